@@ -1,0 +1,9 @@
+# DCC-like (MulRan): a campus, an Ouster-64-like sensor.
+name: dcc_like
+source:
+  kind: synthetic
+  world: campus
+  sensor: ouster64
+  preset: ${data.preset}
+  seed: 202
+thresholds: {train_positive: 10, train_negative: 20, test: 10}   # paper, MulRan

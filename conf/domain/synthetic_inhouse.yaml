@@ -1,0 +1,9 @@
+# In-house-like: a suburb, a Velodyne-32-like sensor.
+name: inhouse_like
+source:
+  kind: synthetic
+  world: suburb
+  sensor: velodyne32
+  preset: ${data.preset}
+  seed: 404
+thresholds: {train_positive: 10, train_negative: 50, test: 25}   # paper, In-house

@@ -1,0 +1,10 @@
+# The paper's 4-step protocol (Oxford → DCC → Riverside → In-house) on the embedded synthetic benchmark.
+defaults:
+  - /domain@domains.oxford_like: synthetic_oxford
+  - /domain@domains.dcc_like: synthetic_dcc
+  - /domain@domains.riverside_like: synthetic_riverside
+  - /domain@domains.inhouse_like: synthetic_inhouse
+  - _self_
+
+name: synthetic_4step
+stop_after: null      # e.g. 2: train the first two domains only (cheap proxies, resume tests)

@@ -1,0 +1,61 @@
+# Root config of `kdfplus-train`. The training settings are the paper's (§ IV-C):
+# Adam, LR 1e-4 dropping ×0.1 at epoch 30 of 60, weight decay 1e-3, batch 16 growing ×1.4 to 256.
+# experiment=demo trims sizes for a laptop CPU (see conf/experiment/demo.yaml).
+defaults:
+  - _self_
+  - protocol: synthetic_4step
+  - backbone: pointnetvlad
+  - method: finetune
+  - trainer: default
+  - logger: csv
+  - experiment: null
+
+seed: 0
+log_every_n_steps: 10
+
+data:
+  root: ${oc.env:KDFPLUS_DATA,data_cache}   # where prepared domain stores live
+  preset: default                           # synthetic benchmark size: tiny | default | large
+  augment: true                             # InCloud / MinkLoc3D training augmentations
+  num_workers: 0
+  preprocess:                               # the one preprocessing path of every source
+    num_points: 4096
+    min_range: 0.1
+    max_range: 25.0                         # capped further by each sensor's range
+    remove_ground: true
+    ground_distance: 0.2
+    ransac_iterations: 250
+
+loss:
+  margin: 0.2                               # batch-hard triplet margin (InCloud, MinkLoc3D)
+
+optim:
+  lr: 1.0e-4                                # paper; the InCloud code used 1e-3 (docs/choices.md)
+  weight_decay: 1.0e-3
+  lr_milestones: [30]
+  lr_gamma: 0.1
+
+batch:
+  start: 16
+  rate: 1.4
+  limit: 256
+  threshold: 0.7                            # grow when < 70% of an epoch's triplets are active (InCloud code)
+
+eval:
+  batch_size: 256
+  all_domains: false                        # true: also evaluate domains not seen yet (forward transfer)
+
+checkpoint:
+  every_n_train_steps: null                 # mid-epoch checkpoints (null: one per epoch)
+
+output:
+  root: outputs
+  run_dir: null                             # explicit run folder; default: deterministic name under output.root
+
+hydra:
+  run:
+    dir: ${output.root}/hydra/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: ${output.root}/hydra-multirun/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,86 @@
+"""Console entry points: ``kdfplus-train``, ``kdfplus-prepare``, ``kdfplus-eval``.
+
+Each is a Hydra app over ``conf/`` (usual overrides: ``kdfplus-train
+method=finetune trainer.max_epochs=5``). The config folder is found next to
+the package (a source checkout or an editable install), or at ``$KDFPLUS_CONF``.
+User-facing errors (:class:`~kdfplus_pl.errors.KdfError`) are printed as one
+clear message instead of a stack trace.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from kdfplus_pl.errors import KdfError
+
+
+def config_dir() -> str:
+    env = os.environ.get("KDFPLUS_CONF")
+    candidates = [Path(env)] if env else []
+    candidates.append(Path(__file__).resolve().parent.parent / "conf")
+    for c in candidates:
+        if (c / "train.yaml").exists():
+            return str(c)
+    raise SystemExit(
+        "kdfplus: cannot find the config folder conf/ (looked at: "
+        + ", ".join(map(str, candidates))
+        + "). Fix: install from a source checkout (`pip install -e .`) or set KDFPLUS_CONF=/path/to/conf."
+    )
+
+
+def _guarded(fn):
+    def wrapper(cfg: DictConfig):
+        logging.getLogger("kdfplus_pl").setLevel(logging.INFO)
+        try:
+            return fn(cfg)
+        except KdfError as exc:
+            print(f"\nkdfplus: error: {exc}", file=sys.stderr, flush=True)
+            sys.exit(2)
+
+    return wrapper
+
+
+@_guarded
+def _train(cfg: DictConfig):
+    from kdfplus_pl.protocol import run
+
+    summary = run(cfg)
+    return summary.get("mean_recall_at_1")
+
+
+@_guarded
+def _prepare(cfg: DictConfig):
+    from kdfplus_pl.config import domain_configs
+    from kdfplus_pl.data.prepare import prepare_domain
+
+    for d in domain_configs(cfg):
+        store = prepare_domain(d, cfg.data)
+        c = store.manifest["counts"]
+        print(f"{store.name}: {store.root}  clouds={c['clouds']} train={c['train']} eval={c['eval']} "
+              f"queries={c['eval_queries']} runs={c['runs']}")
+
+
+@_guarded
+def _evaluate(cfg: DictConfig):
+    """Evaluate a finished (or partial) run's latest model on every domain of the protocol."""
+    from kdfplus_pl.evaluate import evaluate_run
+
+    evaluate_run(cfg)
+
+
+def _main(task, name: str):
+    def entry():
+        hydra.main(version_base="1.3", config_path=config_dir(), config_name=name)(task)()
+
+    return entry
+
+
+train = _main(_train, "train")
+prepare = _main(_prepare, "train")
+evaluate = _main(_evaluate, "train")

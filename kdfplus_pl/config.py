@@ -1,0 +1,45 @@
+"""Checks on the composed config that must fail before any training starts."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from kdfplus_pl.errors import ConfigError
+
+
+def domain_configs(cfg: DictConfig) -> list[dict[str, Any]]:
+    """The protocol's domains in order, as plain dicts (each carries its own name)."""
+    domains = cfg.protocol.get("domains")
+    if not domains:
+        raise ConfigError("protocol.domains is empty: a protocol needs at least one domain (e.g. protocol=synthetic_4step).")
+    out = []
+    for key, spec in domains.items():
+        spec = OmegaConf.to_container(spec, resolve=True)
+        spec.setdefault("name", key)
+        out.append(spec)
+    return out
+
+
+def _check(cond: bool, message: str) -> None:
+    if not cond:
+        raise ConfigError(message)
+
+
+def validate_config(cfg: DictConfig) -> None:
+    T = len(domain_configs(cfg))
+    _check(cfg.loss.margin >= 0, f"loss.margin={cfg.loss.margin} is negative; the triplet margin must be >= 0 (paper: 0.2).")
+    _check(cfg.optim.lr > 0, f"optim.lr={cfg.optim.lr} must be > 0 (paper: 1e-4).")
+    _check(cfg.optim.weight_decay >= 0, f"optim.weight_decay={cfg.optim.weight_decay} must be >= 0 (paper: 1e-3).")
+    _check(0 < cfg.optim.lr_gamma <= 1, f"optim.lr_gamma={cfg.optim.lr_gamma} must be in (0, 1] (paper: 0.1).")
+    b = cfg.batch
+    _check(b.start >= 2, f"batch.start={b.start}: a pair batch needs at least 2 clouds (paper: 16).")
+    _check(b.limit >= b.start, f"batch.limit={b.limit} is below batch.start={b.start}; the cap must be >= the start size (paper: 16 → 256).")
+    _check(b.rate >= 1, f"batch.rate={b.rate} must be >= 1 (paper: 1.4).")
+    _check(0 <= b.threshold <= 1, f"batch.threshold={b.threshold} must be within [0, 1] (InCloud: 0.7).")
+    stop = cfg.protocol.get("stop_after")
+    _check(stop is None or 1 <= stop <= T, f"protocol.stop_after={stop} must be between 1 and the number of domains ({T}), or null.")
+    _check(cfg.eval.batch_size >= 1, f"eval.batch_size={cfg.eval.batch_size} must be >= 1.")
+    names = [d["name"] for d in domain_configs(cfg)]
+    _check(len(set(names)) == len(names), f"protocol.domains has repeated names {names}; each domain needs its own name.")

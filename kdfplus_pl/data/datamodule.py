@@ -1,0 +1,134 @@
+"""DomainDataModule: one domain store as a LightningDataModule.
+
+A training batch is a dict of tensors built in one vectorised fetch
+(``__getitems__``): ``clouds`` (B, P, 3), ``positions`` (B, 2), ``domain`` (B,),
+``is_memory`` (B,), ``index`` (B,) (train-local id), and per-sample thresholds
+``pos_th`` / ``neg_th``. The positive / negative masks are built from poses by
+:func:`geometric_masks` *after* batches are combined, so current-domain and
+memory samples get the right masks (positives only within one domain; other
+domains are always negatives) without any per-pair Python work.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from kdfplus_pl.data.sampler import PairBatchSampler, StatefulPairLoader
+from kdfplus_pl.data.store import DomainStore
+
+
+def geometric_masks(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(positive, negative) masks (B, B) from positions, domains and per-sample thresholds.
+
+    positive: same domain, within the anchor's positive threshold, not itself.
+    negative: another domain, or beyond the anchor's negative threshold.
+    Equal to the store's CSR tuples for clouds of one domain (tested).
+    """
+    pos = batch["positions"].to(torch.float64)
+    dist = torch.cdist(pos, pos)
+    same = batch["domain"][:, None] == batch["domain"][None, :]
+    eye = torch.eye(len(pos), dtype=torch.bool, device=pos.device)
+    positive = same & (dist <= batch["pos_th"][:, None]) & ~eye
+    negative = ~same | (dist > batch["neg_th"][:, None])
+    return positive, negative
+
+
+class PairDataset(Dataset):
+    """Training clouds of one domain, fetched a whole batch at a time."""
+
+    def __init__(self, store: DomainStore, domain_id: int, is_memory: bool = False):
+        self.store = store
+        self.domain_id = int(domain_id)
+        self.is_memory = bool(is_memory)
+        th = store.thresholds
+        self.pos_th, self.neg_th = float(th.train_positive), float(th.train_negative)
+
+    def __len__(self) -> int:
+        return len(self.store.train_idx)
+
+    def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        local = np.asarray(indices, dtype=np.int64)
+        rows = self.store.train_idx[local]
+        order = np.argsort(rows)  # sorted reads are faster on a memory map
+        clouds = np.empty((len(rows), *self.store.clouds.shape[1:]), np.float32)
+        clouds[order] = self.store.clouds[rows[order]]
+        b = len(rows)
+        return {
+            "clouds": torch.from_numpy(clouds),
+            "positions": torch.from_numpy(np.asarray(self.store.positions[rows], np.float64)),
+            "domain": torch.full((b,), self.domain_id, dtype=torch.long),
+            "is_memory": torch.full((b,), self.is_memory, dtype=torch.bool),
+            "index": torch.from_numpy(local),
+            "pos_th": torch.full((b,), self.pos_th, dtype=torch.float64),
+            "neg_th": torch.full((b,), self.neg_th, dtype=torch.float64),
+        }
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: v[0] for k, v in self.__getitems__([i]).items()}
+
+
+class EvalDataset(Dataset):
+    """Evaluation clouds of one domain (databases of every run), in eval order."""
+
+    def __init__(self, store: DomainStore):
+        self.store = store
+
+    def __len__(self) -> int:
+        return len(self.store.eval_idx)
+
+    def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        local = np.asarray(indices, dtype=np.int64)
+        rows = self.store.eval_idx[local]
+        return {"clouds": torch.from_numpy(np.ascontiguousarray(self.store.clouds[rows])), "index": torch.from_numpy(local)}
+
+
+def _identity(batch: Any) -> Any:
+    return batch
+
+
+class DomainDataModule(L.LightningDataModule):
+    def __init__(
+        self,
+        store: DomainStore,
+        domain_id: int,
+        *,
+        batch_start: int = 16,
+        seed: int = 0,
+        num_workers: int = 0,
+        eval_batch_size: int = 256,
+    ):
+        super().__init__()
+        self.store = store
+        self.domain_id = int(domain_id)
+        self.num_workers = int(num_workers)
+        self.eval_batch_size = int(eval_batch_size)
+        self.train_set = PairDataset(store, domain_id)
+        # The batch size restarts at its start value for every domain (a new sampler per domain).
+        self.sampler = PairBatchSampler(store.positives, batch_start, seed=seed * 1000 + domain_id)
+
+    def _batches_processed(self) -> int:
+        trainer = self.trainer
+        if trainer is None:
+            return 0
+        return int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)
+
+    def train_dataloader(self) -> DataLoader:
+        return StatefulPairLoader(
+            self.train_set,
+            batch_sampler=self.sampler,
+            collate_fn=_identity,
+            num_workers=self.num_workers,
+            persistent_workers=False,
+            position_fn=self._batches_processed,
+        )
+
+    def eval_dataloader(self) -> DataLoader:
+        return DataLoader(
+            EvalDataset(self.store), batch_size=self.eval_batch_size, shuffle=False,
+            collate_fn=_identity, num_workers=self.num_workers,
+        )

@@ -1,0 +1,94 @@
+"""prepare: turn a domain config into a domain store on disk, once.
+
+The store folder is named after the domain and a fingerprint of everything
+that determines its content (source settings, preprocessing, thresholds), so a
+matching store is reused and a changed config builds a new one beside it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+from kdfplus_pl.data.preprocess import PreprocessConfig
+from kdfplus_pl.data.sources import make_source
+from kdfplus_pl.data.store import DomainStore, Thresholds, load_or_none
+from kdfplus_pl.errors import ConfigError, DataError
+
+log = logging.getLogger(__name__)
+
+
+def _plain(cfg: Any) -> Any:
+    try:
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(cfg, (DictConfig, ListConfig)):
+            return OmegaConf.to_container(cfg, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    return cfg
+
+
+def preprocess_config(data_preprocess: Mapping, domain_preprocess: Mapping | None, max_range: float | None) -> PreprocessConfig:
+    """Merge the data-wide preprocessing with a domain's overrides; the sensor range caps max_range."""
+    merged = {**_plain(data_preprocess or {}), **_plain(domain_preprocess or {})}
+    if max_range is not None and "max_range" not in (domain_preprocess or {}):
+        merged["max_range"] = min(float(merged.get("max_range", max_range)), float(max_range))
+    try:
+        cfg = PreprocessConfig(**merged)
+    except TypeError as exc:
+        raise ConfigError(f"data.preprocess: {exc}. Allowed keys: {list(PreprocessConfig.__dataclass_fields__)}.") from exc
+    cfg.validate()
+    return cfg
+
+
+def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
+    """Open the domain's store, building it first if absent or stale."""
+    domain_cfg = _plain(domain_cfg)
+    data_cfg = _plain(data_cfg)
+    name = domain_cfg.get("name")
+    if not name:
+        raise ConfigError("a domain config has no `name`. Fix: give every entry of protocol.domains a name.")
+    src_cfg = dict(domain_cfg.get("source") or {})
+    kind = src_cfg.pop("kind", None)
+    if kind is None:
+        raise ConfigError(f"domain '{name}': source.kind is missing (e.g. source.kind=synthetic).")
+    source = make_source(kind, **src_cfg)
+    try:
+        thresholds = Thresholds(**domain_cfg["thresholds"])
+    except (KeyError, TypeError) as exc:
+        raise ConfigError(
+            f"domain '{name}': thresholds must have train_positive, train_negative and test (metres); got "
+            f"{domain_cfg.get('thresholds')}."
+        ) from exc
+    thresholds.validate(f"domain '{name}'")
+    pre = preprocess_config(data_cfg.get("preprocess", {}), domain_cfg.get("preprocess"), source.max_range)
+    description = {"source": source.describe(), "preprocess": vars(pre), "thresholds": vars(thresholds), "name": name}
+    fingerprint = hashlib.sha256(json.dumps(description, sort_keys=True, default=str).encode()).hexdigest()
+    root_dir = Path(str(data_cfg.get("root", "data_cache"))).expanduser()
+    root = root_dir / f"{name}-{fingerprint[:12]}"
+    store = load_or_none(root, fingerprint)
+    if store is not None:
+        log.info("domain '%s': reusing store %s", name, root)
+        return store
+    try:
+        root_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DataError(f"cannot create the data folder {root_dir} ({exc}). Fix: set data.root to a writable folder.") from exc
+    t0 = time.perf_counter()
+    arrays = source.build(pre)
+    store = DomainStore.write(
+        root,
+        name=name,
+        thresholds=thresholds,
+        source=source.describe(),
+        preprocess=vars(pre),
+        fingerprint=fingerprint,
+        **arrays,
+    )
+    log.info("domain '%s': built store %s in %.1f s (%d clouds)", name, root, time.perf_counter() - t0, len(store.clouds))
+    return store

@@ -1,0 +1,289 @@
+"""The on-disk domain store: one folder of plain ``.npy`` arrays plus a manifest.
+
+Every source (the synthetic generator, Oxford / In-house, MulRan, KITTI)
+ends in this one format, so nothing downstream knows where a domain came from:
+
+=====================  ==========================================================
+``clouds.npy``         (N, P, 3) float32 preprocessed clouds in [-1, 1]; memory-mapped
+``positions.npy``      (N, 2) float64 northing / easting in metres
+``runs.npy``           (N,) int32 traversal (run) id of each cloud
+``timestamps.npy``     (N,) float64 seconds
+``train_idx.npy``      indices of the training clouds (outside the test regions)
+``pos_ptr/pos_idx``    CSR positives of each training cloud (train-local ids, self excluded)
+``nonneg_ptr/..idx``   CSR non-negatives (train-local ids, self included)
+``eval_idx.npy``       indices of the evaluation clouds (databases of every run)
+``eval_query.npy``     (len(eval_idx),) bool: the evaluation cloud is also a query
+``manifest.json``      source, thresholds, counts, preprocessing, per-file sha256, version
+=====================  ==========================================================
+
+Only safe formats are written (``.npy`` without pickles, JSON). A store is
+written into a temporary folder and renamed into place, so a killed
+preparation never leaves a half store that looks complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kdfplus_pl.data.tuples import Csr, build_tuples
+from kdfplus_pl.errors import DataError
+
+FORMAT_VERSION = 1
+ARRAYS = (
+    "clouds",
+    "positions",
+    "runs",
+    "timestamps",
+    "train_idx",
+    "pos_ptr",
+    "pos_idx",
+    "nonneg_ptr",
+    "nonneg_idx",
+    "eval_idx",
+    "eval_query",
+)
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Distances in metres: training positives / non-negatives, and test-time true matches."""
+
+    train_positive: float
+    train_negative: float
+    test: float
+
+    def validate(self, where: str = "thresholds") -> None:
+        from kdfplus_pl.errors import ConfigError
+
+        if not (0 < self.train_positive <= self.train_negative):
+            raise ConfigError(
+                f"{where}: need 0 < train_positive ({self.train_positive}) <= train_negative "
+                f"({self.train_negative}). The paper uses 10/50 m (Oxford, In-house) and 10/20 m (MulRan)."
+            )
+        if self.test <= 0:
+            raise ConfigError(f"{where}: test threshold {self.test} must be > 0 (paper: 25 m or 10 m).")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass
+class DomainStore:
+    root: Path
+    manifest: dict[str, Any]
+    clouds: np.ndarray
+    positions: np.ndarray
+    runs: np.ndarray
+    timestamps: np.ndarray
+    train_idx: np.ndarray
+    positives: Csr
+    non_negatives: Csr
+    eval_idx: np.ndarray
+    eval_query: np.ndarray
+    _eval_truth: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def name(self) -> str:
+        return self.manifest["name"]
+
+    @property
+    def thresholds(self) -> Thresholds:
+        return Thresholds(**self.manifest["thresholds"])
+
+    @property
+    def num_points(self) -> int:
+        return int(self.clouds.shape[1])
+
+    # ------------------------------------------------------------------ write
+    @staticmethod
+    def write(
+        root: str | Path,
+        *,
+        name: str,
+        clouds: np.ndarray,
+        positions: np.ndarray,
+        runs: np.ndarray,
+        timestamps: np.ndarray,
+        train_mask: np.ndarray,
+        eval_mask: np.ndarray,
+        query_mask: np.ndarray,
+        thresholds: Thresholds,
+        source: dict[str, Any],
+        preprocess: dict[str, Any],
+        fingerprint: str,
+    ) -> "DomainStore":
+        """Build tuples, validate, and write the store atomically. Returns the opened store."""
+        root = Path(root)
+        thresholds.validate(f"domain '{name}'")
+        clouds = np.ascontiguousarray(clouds, dtype=np.float32)
+        n = len(clouds)
+        train_idx = np.flatnonzero(train_mask).astype(np.int64)
+        eval_idx = np.flatnonzero(eval_mask).astype(np.int64)
+        positives, non_negatives = build_tuples(positions[train_idx], thresholds.train_positive, thresholds.train_negative)
+        arrays = {
+            "clouds": clouds,
+            "positions": np.asarray(positions, np.float64),
+            "runs": np.asarray(runs, np.int32),
+            "timestamps": np.asarray(timestamps, np.float64),
+            "train_idx": train_idx,
+            "pos_ptr": positives.ptr,
+            "pos_idx": positives.idx,
+            "nonneg_ptr": non_negatives.ptr,
+            "nonneg_idx": non_negatives.idx,
+            "eval_idx": eval_idx,
+            "eval_query": np.asarray(query_mask, bool)[eval_idx],
+        }
+        for key in ("positions", "runs", "timestamps"):
+            if len(arrays[key]) != n:
+                raise DataError(f"domain '{name}': {key} has {len(arrays[key])} rows but there are {n} clouds.")
+        tmp = root.with_name(root.name + ".tmp")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        files = {}
+        for key, arr in arrays.items():
+            path = tmp / f"{key}.npy"
+            np.save(path, arr, allow_pickle=False)
+            files[key] = {"sha256": _sha256(path), "shape": list(arr.shape), "dtype": str(arr.dtype)}
+        manifest = {
+            "format_version": FORMAT_VERSION,
+            "name": name,
+            "fingerprint": fingerprint,
+            "source": source,
+            "preprocess": preprocess,
+            "thresholds": vars(thresholds),
+            "counts": {
+                "clouds": int(n),
+                "points_per_cloud": int(clouds.shape[1]),
+                "runs": int(len(np.unique(runs))),
+                "train": int(len(train_idx)),
+                "train_with_positives": int((positives.counts() > 0).sum()),
+                "eval": int(len(eval_idx)),
+                "eval_queries": int(arrays["eval_query"].sum()),
+            },
+            "files": files,
+        }
+        with open(tmp / "manifest.json", "w") as f:
+            json.dump(manifest, f, indent=2)
+            f.flush()
+            os.fsync(f.fileno())
+        if root.exists():
+            shutil.rmtree(root)
+        os.replace(tmp, root)
+        return DomainStore.open(root)
+
+    # ------------------------------------------------------------------- open
+    @staticmethod
+    def read_manifest(root: str | Path) -> dict[str, Any] | None:
+        path = Path(root) / "manifest.json"
+        if not path.exists():
+            return None
+        try:
+            return json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise DataError(
+                f"domain store manifest {path} is unreadable ({exc}). Fix: delete {Path(root)} and run "
+                "`kdfplus-prepare` (or the training command) again to rebuild it."
+            ) from exc
+
+    @classmethod
+    def open(cls, root: str | Path, verify: bool = True) -> "DomainStore":
+        """Open a store, checking that its files match the manifest (shapes and sha256)."""
+        root = Path(root)
+        if not root.is_dir():
+            raise DataError(
+                f"domain store {root} does not exist. Fix: run `kdfplus-prepare` for this domain, "
+                "or point data.root at the folder that holds the prepared stores."
+            )
+        manifest = cls.read_manifest(root)
+        rebuild = f"Fix: delete {root} and prepare the domain again (`kdfplus-prepare`)."
+        if manifest is None:
+            raise DataError(f"domain store {root} has no manifest.json (an interrupted preparation?). {rebuild}")
+        if manifest.get("format_version") != FORMAT_VERSION:
+            raise DataError(
+                f"domain store {root} has format version {manifest.get('format_version')}, this package reads "
+                f"version {FORMAT_VERSION}. {rebuild}"
+            )
+        arrays = {}
+        for key in ARRAYS:
+            path = root / f"{key}.npy"
+            meta = manifest["files"].get(key)
+            if meta is None or not path.exists():
+                raise DataError(f"domain store {root}: file {path.name} is missing or not in the manifest. {rebuild}")
+            try:
+                arr = np.load(path, mmap_mode="r" if key == "clouds" else None, allow_pickle=False)
+            except (ValueError, OSError) as exc:
+                raise DataError(f"domain store {root}: {path.name} is unreadable ({exc}). {rebuild}") from exc
+            if list(arr.shape) != meta["shape"] or str(arr.dtype) != meta["dtype"]:
+                raise DataError(
+                    f"domain store {root}: {path.name} has shape {list(arr.shape)} {arr.dtype}, the manifest says "
+                    f"{meta['shape']} {meta['dtype']}: the store does not match its manifest. {rebuild}"
+                )
+            if verify and _sha256(path) != meta["sha256"]:
+                raise DataError(
+                    f"domain store {root}: {path.name} does not match the sha256 in its manifest (modified or "
+                    f"corrupted on disk). {rebuild}"
+                )
+            arrays[key] = arr
+        store = cls(
+            root=root,
+            manifest=manifest,
+            clouds=arrays["clouds"],
+            positions=arrays["positions"],
+            runs=arrays["runs"],
+            timestamps=arrays["timestamps"],
+            train_idx=arrays["train_idx"],
+            positives=Csr(arrays["pos_ptr"], arrays["pos_idx"]),
+            non_negatives=Csr(arrays["nonneg_ptr"], arrays["nonneg_idx"]),
+            eval_idx=arrays["eval_idx"],
+            eval_query=arrays["eval_query"],
+        )
+        store.validate()
+        return store
+
+    def validate(self) -> None:
+        """Content checks that make training impossible or meaningless; each names the fix."""
+        where = f"domain '{self.name}' ({self.root})"
+        if len(self.train_idx) == 0:
+            raise DataError(f"{where} has no training clouds. Fix: check the source folder and the test regions.")
+        if self.positives.counts().sum() == 0:
+            raise DataError(
+                f"{where}: no training cloud has a positive within {self.thresholds.train_positive} m, so no "
+                "triplet can be formed. Fix: check the poses (units, columns), or raise "
+                "thresholds.train_positive."
+            )
+        if len(np.unique(self.runs[self.eval_idx])) < 2 or not self.eval_query.any():
+            raise DataError(
+                f"{where}: the evaluation set needs at least two runs and some queries (cross-run retrieval). "
+                "Fix: check the test regions and the run folders."
+            )
+
+    # ------------------------------------------------------------ eval truth
+    def eval_arrays(self) -> dict[str, np.ndarray]:
+        """Positions, runs and query flags of the evaluation clouds, in eval order."""
+        return {
+            "positions": self.positions[self.eval_idx],
+            "runs": self.runs[self.eval_idx],
+            "is_query": self.eval_query,
+        }
+
+
+def load_or_none(root: str | Path, fingerprint: str) -> DomainStore | None:
+    """Open the store at ``root`` if its manifest matches ``fingerprint``; None if absent or stale."""
+    manifest = DomainStore.read_manifest(root) if Path(root).is_dir() else None
+    if manifest is None or manifest.get("fingerprint") != fingerprint or manifest.get("format_version") != FORMAT_VERSION:
+        return None
+    return DomainStore.open(root)

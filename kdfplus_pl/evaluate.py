@@ -1,0 +1,36 @@
+"""kdfplus-eval: score a run's latest protocol checkpoint on every domain of its protocol."""
+
+from __future__ import annotations
+
+import json
+
+import torch
+from omegaconf import DictConfig
+
+from kdfplus_pl.config import domain_configs
+from kdfplus_pl.data.prepare import prepare_domain
+from kdfplus_pl.errors import DataError
+from kdfplus_pl.protocol import build_module, evaluate_domain, resolve_run_dir
+
+
+def evaluate_run(cfg: DictConfig) -> dict[str, dict[str, float]]:
+    run_dir = resolve_run_dir(cfg)
+    progress = run_dir / "progress.json"
+    if not progress.exists():
+        raise DataError(
+            f"no finished step in {run_dir} (progress.json is missing). Fix: pass the same overrides as the "
+            "training run, or output.run_dir=<its folder>."
+        )
+    step = json.loads(progress.read_text())["completed"]
+    state = torch.load(run_dir / "protocol" / f"step_{step}.pt", map_location="cpu", weights_only=True)
+    module = build_module(cfg)
+    module.load_state_dict(state["module"])
+    scores = {}
+    for d in domain_configs(cfg):
+        store = prepare_domain(d, cfg.data)
+        scores[store.name] = evaluate_domain(module, store, cfg.eval.batch_size, progress=True)
+        print(f"{store.name}: R@1={scores[store.name]['recall_at_1']:.2f} R@1%={scores[store.name]['recall_at_1pct']:.2f}")
+    out = run_dir / f"eval_step_{step}.json"
+    out.write_text(json.dumps(scores, indent=2))
+    print(f"written {out}")
+    return scores

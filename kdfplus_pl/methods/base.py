@@ -1,0 +1,65 @@
+"""The contract of a method part (one column of the paper's Table I).
+
+A continual-learning method is a composition of small parts (distillation,
+sampling, replay, memory policy, rehearsal, fusion). Each part implements a
+few hooks and keeps its own state; :class:`~kdfplus_pl.module.ContinualLPRModule`
+calls them and knows none of them by name. Parts are registered by name so a
+config selects them (``method.parts``).
+
+Fine-tuning is the empty composition.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import torch
+
+from kdfplus_pl.errors import ConfigError
+
+PARTS: dict[str, type["MethodPart"]] = {}
+
+
+def register_part(name: str) -> Callable[[type["MethodPart"]], type["MethodPart"]]:
+    def deco(cls: type[MethodPart]) -> type[MethodPart]:
+        if name in PARTS:
+            raise ValueError(f"method part {name!r} registered twice")
+        cls.part_name = name
+        PARTS[name] = cls
+        return cls
+
+    return deco
+
+
+class MethodPart:
+    part_name = "part"
+    needs_teacher = False
+    needs_memory = False
+
+    def on_domain_start(self, module, domain_id: int) -> None:
+        """Before ``fit`` on a domain (snapshot what the part needs)."""
+
+    def loss(self, module, batch: dict[str, torch.Tensor], out: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """Named, already weighted loss terms added to the total."""
+        return {}
+
+    def on_domain_end(self, module, trainer, domain_id: int) -> None:
+        """After ``fit`` on a domain, before evaluation."""
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+def build_parts(specs: list[dict] | None) -> list[MethodPart]:
+    """Instantiate parts from ``[{name: ..., **kwargs}, ...]``; unknown names fail at composition."""
+    parts = []
+    for spec in specs or []:
+        spec = dict(spec)
+        name = spec.pop("name", None)
+        if name not in PARTS:
+            raise ConfigError(f"method part {name!r} is unknown. Available parts: {sorted(PARTS) or 'none yet'}.")
+        parts.append(PARTS[name](**spec))
+    return parts

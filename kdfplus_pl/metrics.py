@@ -1,0 +1,480 @@
+"""Place-recognition and continual-learning metrics for KDF+.
+
+Three groups:
+
+* neighbour search: :func:`nearest_neighbours` (torch, chunked ``cdist`` + ``topk``)
+  and :func:`nearest_neighbours_faiss` (``faiss.IndexFlatL2``, used by the benchmark);
+* retrieval recall: :func:`recall_at_k`, :func:`recall_at_one_percent` and the
+  Oxford / PointNetVLAD cross-traversal protocol :func:`multi_session_recall`;
+* continual metrics on a recall matrix ``R`` (row ``l`` = after training step ``l``,
+  column ``t`` = evaluated on domain ``t``, percent): :func:`mean_recall_at_1`,
+  :func:`forgetting`, :func:`forgetting_common` and their per-step curves.
+
+Plus :class:`EmbeddingCollector`, a torchmetrics ``Metric`` that gathers evaluation
+embeddings across batches and DDP ranks.
+
+All recalls are in **percent** (0-100).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torchmetrics import Metric
+from torchmetrics.utilities import dim_zero_cat
+
+__all__ = [
+    "nearest_neighbours",
+    "nearest_neighbours_faiss",
+    "recall_at_k",
+    "recall_at_one_percent",
+    "one_percent_k",
+    "multi_session_recall",
+    "mean_recall_at_1",
+    "forgetting",
+    "forgetting_common",
+    "mean_recall_curve",
+    "forgetting_curve",
+    "forgetting_common_curve",
+    "EmbeddingCollector",
+]
+
+
+# --------------------------------------------------------------------------- #
+# neighbour search
+# --------------------------------------------------------------------------- #
+def _as_float_matrix(x: Any, name: str) -> torch.Tensor:
+    """numpy / torch / nested list -> 2-D float32 tensor (kept on its device)."""
+    if isinstance(x, torch.Tensor):
+        t = x.detach()
+    else:
+        t = torch.as_tensor(np.asarray(x, dtype=np.float32))
+    if t.dtype != torch.float32:
+        t = t.to(torch.float32)
+    if t.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D (n x dim) array, got shape {tuple(t.shape)}")
+    return t
+
+
+def _check_pair(query: torch.Tensor, database: torch.Tensor) -> None:
+    if query.shape[1] != database.shape[1]:
+        raise ValueError(
+            f"query and database dimensions differ: {query.shape[1]} vs {database.shape[1]}"
+        )
+    if database.shape[0] == 0:
+        raise ValueError("database is empty")
+
+
+def _check_k(k: Any) -> int:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+    return int(k)
+
+
+def _canonical_topk(dist: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k smallest entries per row, ties broken by the lower column index.
+
+    ``topk`` alone is deterministic on CPU but picks an arbitrary member of a tie
+    (it does not prefer low indices), so rows whose (k+1)-th distance equals the
+    k-th are redone with a stable sort, and every result is ordered by
+    (distance, index).
+    """
+    # One extra neighbour tells whether an entry outside the result ties with the
+    # k-th (then the chosen subset is arbitrary) at no real cost; a full
+    # `dist <= kth` count would cost about as much as the cdist itself.
+    extra = dist.shape[1] > k
+    vals, idx = dist.topk(k + 1 if extra else k, dim=1, largest=False, sorted=True)
+    if not extra:
+        ambiguous = torch.zeros(dist.shape[0], dtype=torch.bool, device=dist.device)
+    else:
+        ambiguous = vals[:, k] == vals[:, k - 1]
+        vals, idx = vals[:, :k].contiguous(), idx[:, :k].contiguous()
+    if bool(ambiguous.any()):  # rare: redo those rows with a stable full sort
+        rows = ambiguous.nonzero(as_tuple=True)[0]
+        sub_vals, sub_idx = torch.sort(dist[rows], dim=1, stable=True)
+        vals[rows] = sub_vals[:, :k]
+        idx[rows] = sub_idx[:, :k]
+    # Inside the result, equal distances are ordered by index so that e.g. Recall@1
+    # does not depend on topk's internal order: sort by index, then stable by value.
+    idx, order = idx.sort(dim=1)
+    vals = vals.gather(1, order)
+    vals, order = vals.sort(dim=1, stable=True)
+    idx = idx.gather(1, order)
+    return vals, idx
+
+
+def nearest_neighbours(
+    query: Any, database: Any, k: int, chunk_size: int = 4096
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact Euclidean k-nearest neighbours of each query row in ``database``.
+
+    Args:
+        query: (Q, D) array (numpy or torch), cast to float32.
+        database: (N, D) array, cast to float32.
+        k: number of neighbours; clipped to N.
+        chunk_size: queries per ``torch.cdist`` call; bounds memory to
+            ``chunk_size * N`` floats.
+
+    Returns:
+        ``(distances, indices)``: (Q, min(k, N)) float32 / int64 tensors on the
+        input device, ascending by distance (Euclidean, not squared).
+
+    Ties: the result is the first ``k`` entries of a *stable* ascending sort of
+    each query's distances, i.e. among equal distances the lower database index
+    wins, both for which entries are returned and for their order. This is fully
+    deterministic (independent of chunk size and of ``topk``'s internal choice).
+    Note that ``cdist`` uses the matrix-product expansion for large inputs, so
+    distances carry float32 rounding (~1e-6 relative); "equal" means equal after
+    that rounding.
+    """
+    q = _as_float_matrix(query, "query")
+    db = _as_float_matrix(database, "database").to(q.device)
+    _check_pair(q, db)
+    k = min(_check_k(k), db.shape[0])
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+
+    out_d = torch.empty((q.shape[0], k), dtype=torch.float32, device=q.device)
+    out_i = torch.empty((q.shape[0], k), dtype=torch.int64, device=q.device)
+    with torch.no_grad():
+        for start in range(0, q.shape[0], chunk_size):
+            stop = start + chunk_size
+            dist = torch.cdist(q[start:stop], db)
+            out_d[start:stop], out_i[start:stop] = _canonical_topk(dist, k)
+    return out_d, out_i
+
+
+def nearest_neighbours_faiss(
+    query: Any, database: Any, k: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Same contract as :func:`nearest_neighbours`, via ``faiss.IndexFlatL2`` (CPU).
+
+    Distances are converted from faiss' squared L2 to Euclidean. Tie order is
+    faiss' own (not necessarily lowest index first). Returns CPU tensors.
+    """
+    import faiss  # lazy: only the benchmark and optional callers need it
+
+    q = _as_float_matrix(query, "query").cpu()
+    db = _as_float_matrix(database, "database").cpu()
+    _check_pair(q, db)
+    k = min(_check_k(k), db.shape[0])
+    index = faiss.IndexFlatL2(db.shape[1])
+    index.add(np.ascontiguousarray(db.numpy()))
+    sq, idx = index.search(np.ascontiguousarray(q.numpy()), k)
+    dist = np.sqrt(np.maximum(sq, 0.0))  # tiny negatives come from float rounding
+    return torch.from_numpy(dist.astype(np.float32)), torch.from_numpy(idx.astype(np.int64))
+
+
+# --------------------------------------------------------------------------- #
+# retrieval recall
+# --------------------------------------------------------------------------- #
+def _index_set(p: Any) -> set[int]:
+    if isinstance(p, torch.Tensor):
+        return set(p.reshape(-1).tolist())
+    return {int(v) for v in np.asarray(p).reshape(-1).tolist()}
+
+
+def _hit_counts(neighbours: np.ndarray, positive_sets: list[set[int]], ks: Sequence[int]) -> list[int]:
+    """For each k in ``ks``: how many rows have a true match among their first k."""
+    counts = [0] * len(ks)
+    for row, pos in zip(neighbours.tolist(), positive_sets):
+        # rank of the first true match (len(row) if none): hit for every k > rank
+        rank = next((r for r, j in enumerate(row) if j in pos), len(row))
+        for c, k in enumerate(ks):
+            if rank < k:
+                counts[c] += 1
+    return counts
+
+
+def one_percent_k(num_database: int) -> int:
+    """k for Recall@1%: ``max(round(N / 100), 1)`` (Python's round, half to even)."""
+    return max(int(round(num_database / 100.0)), 1)
+
+
+def recall_at_k(query: Any, database: Any, positives: Sequence[Sequence[int]], k: int) -> float:
+    """Recall@k in percent.
+
+    A query is a hit when any of its ``k`` nearest database entries is one of its
+    true matches ``positives[i]`` (database indices). Queries with no true match
+    are skipped, as in the PointNetVLAD protocol. Returns ``nan`` when no query has
+    a true match.
+    """
+    q = _as_float_matrix(query, "query")
+    k = _check_k(k)
+    if len(positives) != q.shape[0]:
+        raise ValueError(f"positives has {len(positives)} entries for {q.shape[0]} queries")
+    keep = [i for i, p in enumerate(positives) if len(p) > 0]
+    if not keep:
+        return float("nan")
+    # Only queries that count are searched.
+    _, idx = nearest_neighbours(q[keep], database, k)
+    (hits,) = _hit_counts(idx.cpu().numpy(), [_index_set(positives[i]) for i in keep], [k])
+    return 100.0 * hits / len(keep)
+
+
+def recall_at_one_percent(query: Any, database: Any, positives: Sequence[Sequence[int]]) -> float:
+    """Recall@1%: :func:`recall_at_k` with ``k = max(round(N / 100), 1)``."""
+    n = _as_float_matrix(database, "database").shape[0]
+    return recall_at_k(query, database, positives, one_percent_k(n))
+
+
+def multi_session_recall(
+    embeddings: Any,
+    positions: Any,
+    run_ids: Any,
+    is_query: Any,
+    threshold: float,
+) -> dict[str, float | int]:
+    """Oxford / PointNetVLAD cross-traversal evaluation of one domain.
+
+    For every ordered pair (database run ``i``, query run ``j``), ``i != j``:
+    the database is every scan of run ``i``; the queries are the scans of run
+    ``j`` flagged ``is_query``; a query's true matches are the database scans whose
+    position is within ``threshold`` metres (Euclidean on ``positions``, inclusive:
+    distance ``<= threshold``). Recall@1 and Recall@1% (k = max(round(N_i/100), 1))
+    are computed per pair over the queries with at least one true match; pairs
+    without any such query are skipped.
+
+    Args:
+        embeddings: (N, D) descriptors.
+        positions: (N, P) metric coordinates (usually P = 2, northing/easting).
+            Handled in float64: UTM values (~5e6 m) lose ~0.5 m in float32.
+        run_ids: (N,) integer traversal id per scan.
+        is_query: (N,) bool, whether a scan may be used as a query.
+        threshold: true-match radius in metres.
+
+    Returns:
+        ``{"recall_at_1", "recall_at_1pct"}``: unweighted means over evaluated pairs
+        (the protocol; a pair with few queries counts as much as a large one),
+        ``nan`` when no pair is evaluated; ``"num_pairs"``: evaluated pairs;
+        ``"num_queries"``: evaluated queries summed over pairs.
+    """
+    from scipy.spatial import cKDTree  # exact float64 radius search
+
+    emb = _as_float_matrix(embeddings, "embeddings")
+    pos = np.asarray(
+        positions.detach().cpu().numpy() if isinstance(positions, torch.Tensor) else positions,
+        dtype=np.float64,
+    )
+    runs = np.asarray(run_ids.cpu().numpy() if isinstance(run_ids, torch.Tensor) else run_ids)
+    isq = np.asarray(
+        is_query.cpu().numpy() if isinstance(is_query, torch.Tensor) else is_query, dtype=bool
+    )
+    n = emb.shape[0]
+    if pos.ndim == 1:
+        pos = pos[:, None]
+    if pos.shape[0] != n or runs.reshape(-1).shape[0] != n or isq.reshape(-1).shape[0] != n:
+        raise ValueError(
+            f"embeddings ({n}), positions ({pos.shape[0]}), run_ids ({runs.size}) and "
+            f"is_query ({isq.size}) must have the same length"
+        )
+    if not threshold >= 0:
+        raise ValueError(f"threshold must be >= 0, got {threshold!r}")
+    runs, isq = runs.reshape(-1), isq.reshape(-1)
+    unique_runs = np.unique(runs)
+    if unique_runs.size < 2:
+        raise ValueError(
+            f"multi_session_recall needs scans from at least 2 runs, got {unique_runs.size}"
+        )
+
+    r1, r1pct, num_queries = [], [], 0
+    for db_run in unique_runs:
+        db_idx = np.flatnonzero(runs == db_run)
+        tree = cKDTree(pos[db_idx])
+        k1pct = one_percent_k(db_idx.size)
+        for q_run in unique_runs:
+            if q_run == db_run:
+                continue
+            q_idx = np.flatnonzero((runs == q_run) & isq)
+            if q_idx.size == 0:
+                continue
+            # positions of db_idx within 'threshold', as local database indices
+            matches = tree.query_ball_point(pos[q_idx], r=threshold)
+            keep = [m for m, hits in enumerate(matches) if len(hits) > 0]
+            if not keep:
+                continue
+            _, nn = nearest_neighbours(emb[q_idx[keep]], emb[db_idx], k1pct)
+            hit1, hitpct = _hit_counts(
+                nn.cpu().numpy(), [set(matches[m]) for m in keep], [1, k1pct]
+            )
+            r1.append(100.0 * hit1 / len(keep))
+            r1pct.append(100.0 * hitpct / len(keep))
+            num_queries += len(keep)
+
+    return {
+        "recall_at_1": float(np.mean(r1)) if r1 else float("nan"),
+        "recall_at_1pct": float(np.mean(r1pct)) if r1pct else float("nan"),
+        "num_pairs": len(r1),
+        "num_queries": num_queries,
+    }
+
+
+# --------------------------------------------------------------------------- #
+# continual metrics on a recall matrix
+# --------------------------------------------------------------------------- #
+def _recall_matrix(R: Any) -> np.ndarray:
+    """Nested lists (None = not evaluated) or an array (NaN) -> float64 T x T, NaN."""
+    if isinstance(R, torch.Tensor):
+        R = R.detach().cpu().numpy()
+    if isinstance(R, np.ndarray):
+        if R.ndim != 2 or R.shape[0] != R.shape[1] or R.shape[0] < 1:
+            raise ValueError(f"recall matrix must be square T x T with T >= 1, got shape {R.shape}")
+        return R.astype(np.float64)
+    if isinstance(R, (str, bytes)) or not isinstance(R, Sequence):
+        raise ValueError(f"recall matrix must be a T x T nested list or array, got {type(R).__name__}")
+    T = len(R)
+    if T < 1:
+        raise ValueError("recall matrix is empty (need T >= 1)")
+    out = np.full((T, T), np.nan)
+    for l, row in enumerate(R):
+        if isinstance(row, (str, bytes)) or not isinstance(row, (Sequence, np.ndarray)) or len(row) != T:
+            got = len(row) if isinstance(row, (Sequence, np.ndarray)) else type(row).__name__
+            raise ValueError(f"recall matrix must be square T x T (T={T}); row {l} has {got} entries")
+        for t, v in enumerate(row):
+            if v is not None:
+                out[l, t] = float(v)
+    return out
+
+
+def _mean_last_row(M: np.ndarray) -> float:
+    last = M[-1]
+    missing = np.flatnonzero(np.isnan(last))
+    if missing.size:
+        raise ValueError(
+            f"mean recall needs every domain evaluated after the last step; missing domain "
+            f"column(s) {missing.tolist()} in row {M.shape[0] - 1}"
+        )
+    return float(last.mean())
+
+
+def _forgetting(M: np.ndarray, common: bool) -> float:
+    T = M.shape[0]
+    if T == 1:
+        return float("nan")  # nothing can have been forgotten yet
+    drops = []
+    for t in range(T - 1):  # 0-based domain t; the paper's t + 1
+        # paper: rows 0..t (steps 1..t+1); common: rows t..T-2 (steps t+1..T-1)
+        rows = M[t : T - 1, t] if common else M[: t + 1, t]
+        final = M[T - 1, t]
+        if np.isnan(final):
+            raise ValueError(f"forgetting needs domain column {t} evaluated after the last step")
+        if np.all(np.isnan(rows)):
+            raise ValueError(f"forgetting: domain column {t} has no evaluated entry to take a peak from")
+        drops.append(np.nanmax(rows) - final)
+    return float(np.mean(drops))
+
+
+def mean_recall_at_1(R: Any) -> float:
+    """mR@1 = (1/T) * sum_t R[T][t]: mean recall over all domains after the last step.
+
+    Raises ValueError if the matrix is not square or the last row has a ``None``.
+    """
+    return _mean_last_row(_recall_matrix(R))
+
+
+def forgetting(R: Any) -> float:
+    """The paper's forgetting (1-based):
+
+        F = 1/(T-1) * sum_{t=1}^{T-1} ( max_{l in 1..t} R[l][t] - R[T][t] )
+
+    i.e. for every domain but the last, the best recall reached up to and including
+    the step that introduced it, minus its recall after the final step. The max
+    is over evaluated entries; when only seen domains are evaluated it is simply
+    R[t][t]. Positive = forgotten. ``nan`` for T = 1 (undefined).
+    """
+    return _forgetting(_recall_matrix(R), common=False)
+
+
+def forgetting_common(R: Any) -> float:
+    """The common variant (1-based): max over l in {t..T-1} instead of {1..t}.
+
+        F_c = 1/(T-1) * sum_{t=1}^{T-1} ( max_{l in t..T-1} R[l][t] - R[T][t] )
+
+    The peak is taken from the step that introduced domain t up to the step before
+    the last. It differs from :func:`forgetting` in two ways: it counts a drop from
+    a *later* peak (domain t improves after being introduced -- backward transfer
+    -- and then falls back: the paper measures only from R[t][t]); and it ignores
+    evaluations *before* domain t was trained on (zero-shot rows l < t, which the
+    paper's max includes when every domain is evaluated at every step).
+    ``nan`` for T = 1.
+    """
+    return _forgetting(_recall_matrix(R), common=True)
+
+
+def _curve(R: Any, fn) -> list[float]:
+    M = _recall_matrix(R)
+    out = []
+    for l in range(M.shape[0]):
+        try:
+            out.append(fn(M[: l + 1, : l + 1]))
+        except ValueError:  # an entry needed at this step was not evaluated
+            out.append(float("nan"))
+    return out
+
+
+def mean_recall_curve(R: Any) -> list[float]:
+    """Per-step mR@1: entry l (0-based) = mean of R[l][0..l], the domains seen so far.
+
+    ``nan`` where a needed entry is missing.
+    """
+    return _curve(R, _mean_last_row)
+
+
+def forgetting_curve(R: Any) -> list[float]:
+    """Per-step paper forgetting: entry l = :func:`forgetting` of the leading
+    (l+1) x (l+1) block. Entry 0 (after step 1) is ``nan``; the last entry equals
+    ``forgetting(R)``."""
+    return _curve(R, lambda M: _forgetting(M, common=False))
+
+
+def forgetting_common_curve(R: Any) -> list[float]:
+    """Per-step :func:`forgetting_common` (entry 0 is ``nan``)."""
+    return _curve(R, lambda M: _forgetting(M, common=True))
+
+
+# --------------------------------------------------------------------------- #
+# embedding collection
+# --------------------------------------------------------------------------- #
+class EmbeddingCollector(Metric):
+    """Gathers evaluation embeddings and their dataset indices across batches.
+
+    ``update(embeddings, indices)`` per batch; ``compute()`` returns
+    ``(embeddings, indices)`` sorted by index. States are lists reduced with
+    ``dim_zero_cat``, so under DDP every rank gets all ranks' rows. Duplicate
+    indices (``DistributedSampler`` pads ranks by repeating samples) are dropped,
+    keeping the first, so row i lines up with the i-th evaluated sample.
+    """
+
+    full_state_update = False
+    is_differentiable = False
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.add_state("embeddings", default=[], dist_reduce_fx="cat")
+        self.add_state("indices", default=[], dist_reduce_fx="cat")
+
+    def update(self, embeddings: torch.Tensor, indices: torch.Tensor) -> None:
+        embeddings = torch.as_tensor(embeddings).detach()
+        indices = torch.as_tensor(indices, device=embeddings.device).detach().reshape(-1).long()
+        if embeddings.ndim != 2 or embeddings.shape[0] != indices.shape[0]:
+            raise ValueError(
+                f"expected embeddings (B, D) and indices (B,), got {tuple(embeddings.shape)} "
+                f"and {tuple(indices.shape)}"
+            )
+        self.embeddings.append(embeddings)
+        self.indices.append(indices)
+
+    def compute(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if isinstance(self.indices, list) and len(self.indices) == 0:
+            raise ValueError("EmbeddingCollector.compute() called before any update()")
+        emb = dim_zero_cat(self.embeddings)
+        idx = dim_zero_cat(self.indices)
+        idx, order = torch.sort(idx, stable=True)
+        emb = emb[order]
+        first = torch.ones_like(idx, dtype=torch.bool)
+        first[1:] = idx[1:] != idx[:-1]
+        return emb[first], idx[first]

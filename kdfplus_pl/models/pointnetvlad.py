@@ -1,0 +1,143 @@
+"""PointNetVLAD (Uy & Lee, CVPR 2018) in the InCloud PyTorch configuration.
+
+PointNet local features -> NetVLAD -> place descriptor. A GeM-pooled view of the
+same local features is exposed as well, for heads that want a plain global feature.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from kdfplus_pl.models.pooling import GeM, NetVLADLoupe
+
+__all__ = ["STN", "PointNetVLAD"]
+
+
+class STN(nn.Module):
+    """Spatial transformer predicting a ``k x k`` matrix, initialised to the identity.
+
+    ``k == 3``: input is the raw cloud ``(B, P, 3)``; first layer is Conv2d(1, 64, (1, 3)).
+    otherwise: input is a feature map ``(B, k, P)``; first layer is a 1x1 conv.
+    Pooling is a max over points, so any P works.
+    """
+
+    def __init__(self, k: int = 3, feature_dim: int = 1024, batch_norm: bool = False) -> None:
+        super().__init__()
+        self.k = k
+        self.feature_dim = feature_dim
+        if k == 3:
+            self.conv1 = nn.Conv2d(1, 64, kernel_size=(1, 3))
+        else:
+            self.conv1 = nn.Conv1d(k, 64, kernel_size=1)
+        self.conv2 = nn.Conv1d(64, 128, kernel_size=1)
+        self.conv3 = nn.Conv1d(128, feature_dim, kernel_size=1)
+        self.fc1 = nn.Linear(feature_dim, 512)
+        self.fc2 = nn.Linear(512, 256)
+        self.fc3 = nn.Linear(256, k * k)
+
+        norm1d = (lambda c: nn.BatchNorm1d(c)) if batch_norm else (lambda c: nn.Identity())
+        self.bn1, self.bn2, self.bn3 = norm1d(64), norm1d(128), norm1d(feature_dim)
+        self.bn4, self.bn5 = norm1d(512), norm1d(256)
+
+        # Zero last layer + identity offset: the transform starts as a no-op.
+        nn.init.zeros_(self.fc3.weight)
+        nn.init.zeros_(self.fc3.bias)
+        self.register_buffer("identity", torch.eye(k).flatten(), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b = x.shape[0]
+        if self.k == 3:
+            x = self.conv1(x.unsqueeze(1)).squeeze(-1)  # (B, 1, P, 3) -> (B, 64, P)
+        else:
+            x = self.conv1(x)
+        x = F.relu(self.bn1(x))
+        x = F.relu(self.bn2(self.conv2(x)))
+        x = F.relu(self.bn3(self.conv3(x)))
+        x = x.amax(dim=-1)  # max over points
+        x = F.relu(self.bn4(self.fc1(x)))
+        x = F.relu(self.bn5(self.fc2(x)))
+        x = self.fc3(x) + self.identity
+        return x.view(b, self.k, self.k)
+
+
+class PointNetVLAD(nn.Module):
+    """PointNetVLAD place-recognition network.
+
+    Args:
+        feature_dim: width of the local point features (paper: 1024). The STN widths
+            that were 1024 in the paper scale with it too.
+        num_clusters: NetVLAD clusters K (paper: 64).
+        output_dim: descriptor size (paper: 256).
+        gating: context gating after NetVLAD.
+        input_transform / feature_transform: use the 3x3 / 64x64 STNs.
+        stn_batch_norm: BatchNorm inside the STNs (InCloud: off).
+
+    ``forward(clouds)`` with clouds ``(B, P, 3)`` returns
+    ``{"embedding": (B, output_dim), "gem": (B, feature_dim)}``.
+    """
+
+    def __init__(
+        self,
+        feature_dim: int = 1024,
+        num_clusters: int = 64,
+        output_dim: int = 256,
+        gating: bool = True,
+        input_transform: bool = True,
+        feature_transform: bool = True,
+        stn_batch_norm: bool = False,
+    ) -> None:
+        super().__init__()
+        self.feature_dim = feature_dim
+        self.num_clusters = num_clusters
+        self.output_dim = output_dim
+        self.embedding_dim = output_dim
+        self.gem_dim = feature_dim
+
+        self.stn3d = STN(3, feature_dim, stn_batch_norm) if input_transform else None
+        self.stn_feature = STN(64, feature_dim, stn_batch_norm) if feature_transform else None
+
+        self.conv1 = nn.Conv2d(1, 64, kernel_size=(1, 3))
+        self.conv2 = nn.Conv1d(64, 64, kernel_size=1)
+        self.conv3 = nn.Conv1d(64, 64, kernel_size=1)
+        self.conv4 = nn.Conv1d(64, 128, kernel_size=1)
+        self.conv5 = nn.Conv1d(128, feature_dim, kernel_size=1)
+        self.bn1 = nn.BatchNorm1d(64)
+        self.bn2 = nn.BatchNorm1d(64)
+        self.bn3 = nn.BatchNorm1d(64)
+        self.bn4 = nn.BatchNorm1d(128)
+        self.bn5 = nn.BatchNorm1d(feature_dim)
+
+        self.net_vlad = NetVLADLoupe(
+            feature_dim=feature_dim,
+            num_clusters=num_clusters,
+            output_dim=output_dim,
+            gating=gating,
+            add_batch_norm=True,
+        )
+        self.gem = GeM()
+
+    def local_features(self, clouds: torch.Tensor) -> torch.Tensor:
+        """PointNet trunk: ``(B, P, 3) -> (B, feature_dim, P)``."""
+        if clouds.dim() != 3 or clouds.shape[-1] != 3:
+            raise ValueError(f"PointNetVLAD expects clouds (B, P, 3), got {tuple(clouds.shape)}")
+        x = clouds
+        if self.stn3d is not None:
+            x = torch.bmm(x, self.stn3d(x))  # (B, P, 3) x (B, 3, 3)
+        x = self.conv1(x.unsqueeze(1)).squeeze(-1)  # (B, 64, P)
+        x = F.relu(self.bn1(x))
+        x = F.relu(self.bn2(self.conv2(x)))
+        if self.stn_feature is not None:
+            t = self.stn_feature(x)  # (B, 64, 64)
+            # Row-vector convention, as for the input transform: f_p <- f_p T.
+            x = torch.bmm(t.transpose(1, 2), x)
+        x = F.relu(self.bn3(self.conv3(x)))
+        x = F.relu(self.bn4(self.conv4(x)))
+        # No ReLU on the last layer (as published): NetVLAD sees signed features.
+        return self.bn5(self.conv5(x))
+
+    def forward(self, clouds: torch.Tensor) -> dict[str, torch.Tensor]:
+        feats = self.local_features(clouds)  # (B, D, P)
+        embedding = self.net_vlad(feats.transpose(1, 2))  # NetVLAD takes (B, N, D)
+        return {"embedding": embedding, "gem": self.gem(feats)}

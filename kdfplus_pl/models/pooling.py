@@ -1,0 +1,145 @@
+"""Global pooling layers: GeM and the PointNetVLAD NetVLAD aggregator."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["GeM", "GatingContext", "NetVLADLoupe"]
+
+
+class GeM(nn.Module):
+    """Generalized-mean pooling over the last axis: ``(B, C, N) -> (B, C)``.
+
+    ``p`` is learnable: p=1 is average pooling, p -> inf tends to max pooling.
+    """
+
+    def __init__(self, p: float = 3.0, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.p = nn.Parameter(torch.ones(1) * p)
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        if x.dim() != 3:
+            raise ValueError(f"GeM expects (B, C, N) features, got shape {tuple(x.shape)}")
+        # Clamp keeps the base positive so fractional powers (and d/dp via log) stay finite.
+        x = x.clamp(min=self.eps).pow(self.p)
+        if mask is None:
+            pooled = x.mean(dim=-1)
+        else:
+            if mask.shape != (x.shape[0], x.shape[-1]):
+                raise ValueError(
+                    f"mask must be (B, N) = {(x.shape[0], x.shape[-1])}, got {tuple(mask.shape)}"
+                )
+            m = mask.to(x.dtype).unsqueeze(1)  # (B, 1, N)
+            count = m.sum(dim=-1).clamp(min=1.0)
+            pooled = (x * m).sum(dim=-1) / count
+            # A cloud with no valid points would give 0 and an infinite gradient in pow(1/p);
+            # eps**p is the smallest value a non-empty cloud can produce anyway.
+            pooled = pooled.clamp(min=self.eps ** self.p.detach())
+        return pooled.pow(1.0 / self.p)
+
+    def extra_repr(self) -> str:
+        return f"p={self.p.item():.4f}, eps={self.eps}"
+
+
+class GatingContext(nn.Module):
+    """Context gating ``y * sigmoid(BN(y W_g))`` (Miech et al.), as used after NetVLAD."""
+
+    def __init__(self, dim: int, add_batch_norm: bool = True) -> None:
+        super().__init__()
+        self.dim = dim
+        self.add_batch_norm = add_batch_norm
+        self.gating_weights = nn.Parameter(torch.randn(dim, dim) / math.sqrt(dim))
+        if add_batch_norm:
+            self.bn = nn.BatchNorm1d(dim)
+            self.gating_biases = None
+        else:
+            # Without BN a bias takes over its shift role.
+            self.bn = None
+            self.gating_biases = nn.Parameter(torch.randn(dim) / math.sqrt(dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        gates = x @ self.gating_weights
+        gates = self.bn(gates) if self.bn is not None else gates + self.gating_biases
+        return x * torch.sigmoid(gates)
+
+
+class NetVLADLoupe(nn.Module):
+    """NetVLAD aggregation of local features ``(B, N, D) -> (B, output_dim)``.
+
+    Follows the PointNetVLAD / InCloud PyTorch port: soft-assignment through BN,
+    learnable cluster centres, intra + global L2 normalisation, a linear projection
+    with BN, then optional context gating. The output is *not* re-normalised.
+    Nothing depends on N, so any number of points works.
+    """
+
+    def __init__(
+        self,
+        feature_dim: int,
+        num_clusters: int,
+        output_dim: int,
+        gating: bool = True,
+        add_batch_norm: bool = True,
+    ) -> None:
+        super().__init__()
+        self.feature_dim = feature_dim
+        self.num_clusters = num_clusters
+        self.output_dim = output_dim
+        self.gating = gating
+        self.add_batch_norm = add_batch_norm
+
+        d, k = feature_dim, num_clusters
+        self.cluster_weights = nn.Parameter(torch.randn(d, k) / math.sqrt(d))
+        self.cluster_weights2 = nn.Parameter(torch.randn(1, d, k) / math.sqrt(d))
+        self.hidden1_weights = nn.Parameter(torch.randn(d * k, output_dim) / math.sqrt(d))
+        if add_batch_norm:
+            self.bn1 = nn.BatchNorm1d(k)
+            self.cluster_biases = None
+        else:
+            self.bn1 = None
+            self.cluster_biases = nn.Parameter(torch.randn(k) / math.sqrt(d))
+        self.bn2 = nn.BatchNorm1d(output_dim)
+        self.context_gating = GatingContext(output_dim, add_batch_norm) if gating else None
+
+    def compute_vlad(self, x: torch.Tensor) -> torch.Tensor:
+        """Steps 1-4: the L2-normalised VLAD vector ``(B, D*K)``, before projection/gating."""
+        if x.dim() != 3 or x.shape[-1] != self.feature_dim:
+            raise ValueError(
+                f"NetVLADLoupe expects (B, N, {self.feature_dim}) features, got {tuple(x.shape)}"
+            )
+        b, n, _ = x.shape
+        k = self.num_clusters
+
+        activation = x @ self.cluster_weights  # (B, N, K)
+        if self.bn1 is not None:
+            # BN statistics are over all points of the batch, per cluster.
+            activation = self.bn1(activation.reshape(b * n, k)).reshape(b, n, k)
+        else:
+            activation = activation + self.cluster_biases
+        activation = F.softmax(activation, dim=-1)
+
+        a_sum = activation.sum(dim=1, keepdim=True)  # (B, 1, K)
+        a = a_sum * self.cluster_weights2  # (B, D, K)
+
+        vlad = x.transpose(1, 2) @ activation - a  # (B, D, K)
+        vlad = F.normalize(vlad, p=2, dim=1)  # intra-normalisation per cluster
+        vlad = vlad.reshape(b, -1)  # D-major flatten, as in the original
+        return F.normalize(vlad, p=2, dim=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        vlad = self.compute_vlad(x) @ self.hidden1_weights
+        vlad = self.bn2(vlad)
+        if self.context_gating is not None:
+            vlad = self.context_gating(vlad)
+        return vlad
+
+    def extra_repr(self) -> str:
+        return (
+            f"feature_dim={self.feature_dim}, num_clusters={self.num_clusters}, "
+            f"output_dim={self.output_dim}, gating={self.gating}, "
+            f"add_batch_norm={self.add_batch_norm}"
+        )

@@ -1,0 +1,286 @@
+"""End-of-run reporting: ``results.json``, a console table and two PNG figures.
+
+The recall matrix ``R`` follows :mod:`kdfplus_pl.metrics`: T x T, row ``l`` = after
+training step ``l``, column ``t`` = evaluated on domain ``t``, percent, ``None`` (or
+NaN) where not evaluated. Lists are 0-based; the paper's step/domain numbers are
+1-based, which ``results.json`` spells out in its ``"note"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .metrics import (
+    _recall_matrix,
+    forgetting,
+    forgetting_common,
+    forgetting_curve,
+    mean_recall_at_1,
+    mean_recall_curve,
+)
+
+__all__ = ["write_results_json", "format_recall_table", "plot_recall_heatmap", "plot_curves"]
+
+RESULTS_NOTE = "list index i is step i+1 (row) / domain i+1 (column)"
+
+
+# --------------------------------------------------------------------------- #
+# helpers
+# --------------------------------------------------------------------------- #
+def _jsonable(obj: Any) -> Any:
+    """Plain JSON types only; NaN/inf -> None so the file stays valid JSON."""
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    try:  # OmegaConf DictConfig / ListConfig from Hydra
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(obj, (DictConfig, ListConfig)):
+            return _jsonable(OmegaConf.to_container(obj, resolve=True))
+    except ImportError:
+        pass
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return _jsonable(dataclasses.asdict(obj))
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if hasattr(obj, "tolist"):  # numpy arrays, torch tensors
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (Sequence, set, frozenset)):
+        return [_jsonable(v) for v in obj]
+    # Unknown objects (e.g. a class in a config): a string beats failing at the
+    # end of a long run.
+    return str(obj)
+
+
+def _matrix_to_list(M: np.ndarray) -> list[list[float | None]]:
+    return [[None if math.isnan(v) else float(v) for v in row] for row in M.tolist()]
+
+
+def _or_nan(fn, R: Any) -> float:
+    """Metric value, or NaN when a needed entry was not evaluated (partial runs)."""
+    try:
+        return fn(R)
+    except ValueError:
+        return float("nan")
+
+
+def _check_domains(domains: Sequence[str], M: np.ndarray, name: str = "recall_at_1") -> list[str]:
+    domains = [str(d) for d in domains]
+    if len(domains) != M.shape[0]:
+        raise ValueError(f"{len(domains)} domain names for a {M.shape[0]} x {M.shape[0]} {name} matrix")
+    return domains
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    """Write via a temp file in the same folder + fsync + os.replace, so a reader
+    (or a crash) never sees a half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    try:  # persist the rename itself (POSIX); best effort elsewhere
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except OSError:
+        pass
+
+
+# --------------------------------------------------------------------------- #
+# results.json
+# --------------------------------------------------------------------------- #
+def write_results_json(
+    path: str | os.PathLike,
+    *,
+    domains: Sequence[str],
+    recall_at_1: Any,
+    recall_at_1pct: Any = None,
+    method: str,
+    backbone: str,
+    seed: int,
+    config: Any,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Write ``results.json`` atomically and return the dict that was written.
+
+    ``path`` is the file to write; if it is an existing directory, ``results.json``
+    is written inside it. Keys: ``domains``, ``recall_at_1`` (T x T, ``null`` where
+    not evaluated), ``recall_at_1pct`` (only if given), ``mean_recall_at_1``,
+    ``forgetting`` (paper), ``forgetting_common`` (variant), ``mean_recall_at_1_curve``,
+    ``forgetting_curve``, ``method``, ``backbone``, ``seed``, ``config`` (plain dict,
+    OmegaConf resolved), ``note``, then ``extra``'s keys (which may not shadow these).
+    Metrics that a partial matrix cannot define are ``null``; NaN is never written.
+    A matrix of the wrong shape raises ValueError.
+    """
+    M = _recall_matrix(recall_at_1)
+    domains = _check_domains(domains, M)
+    result: dict[str, Any] = {"domains": domains, "recall_at_1": _matrix_to_list(M)}
+    if recall_at_1pct is not None:
+        P = _recall_matrix(recall_at_1pct)
+        if P.shape != M.shape:
+            raise ValueError(f"recall_at_1pct shape {P.shape} differs from recall_at_1 shape {M.shape}")
+        result["recall_at_1pct"] = _matrix_to_list(P)
+    result.update(
+        {
+            "mean_recall_at_1": _or_nan(mean_recall_at_1, M),
+            "forgetting": _or_nan(forgetting, M),
+            "forgetting_common": _or_nan(forgetting_common, M),
+            "mean_recall_at_1_curve": mean_recall_curve(M),
+            "forgetting_curve": forgetting_curve(M),
+            "method": method,
+            "backbone": backbone,
+            "seed": seed,
+            "config": {} if config is None else config,
+            "note": RESULTS_NOTE,
+        }
+    )
+    if extra:
+        clash = sorted(set(extra) & set(result))
+        if clash:
+            raise ValueError(f"extra keys {clash} would overwrite computed results")
+        result.update(extra)
+    result = _jsonable(result)
+    if not isinstance(result["config"], dict):
+        raise ValueError(f"config must be a mapping, got {type(config).__name__}")
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.json"
+    # allow_nan=False: fail loudly rather than emit the non-JSON token NaN
+    _atomic_write_text(path, json.dumps(result, indent=2, allow_nan=False) + "\n")
+    return result
+
+
+# --------------------------------------------------------------------------- #
+# console table
+# --------------------------------------------------------------------------- #
+def _fmt(v: float, spec: str) -> str:
+    return "n/a" if v is None or math.isnan(v) else format(v, spec)
+
+
+def format_recall_table(domains: Sequence[str], R: Any) -> str:
+    """Plain-text recall matrix plus mR@1 and forgetting (paper and common variant).
+
+    Rows are "after step k: <domain>" (k 1-based), columns the evaluated domains,
+    values with 1 decimal, "—" where not evaluated; "n/a" for undefined summaries.
+    """
+    M = _recall_matrix(R)
+    domains = _check_domains(domains, M)
+    labels = [f"after step {k + 1}: {d}" for k, d in enumerate(domains)]
+    lw = max(len(s) for s in labels)
+    cells = [["—" if math.isnan(v) else f"{v:.1f}" for v in row] for row in M.tolist()]
+    widths = [max(len(d), *(len(row[t]) for row in cells)) for t, d in enumerate(domains)]
+
+    lines = ["  ".join([" " * lw] + [d.rjust(w) for d, w in zip(domains, widths)])]
+    for label, row in zip(labels, cells):
+        lines.append("  ".join([label.ljust(lw)] + [c.rjust(w) for c, w in zip(row, widths)]))
+    lines.append(f"mR@1 = {_fmt(_or_nan(mean_recall_at_1, M), '.2f')}")
+    lines.append(
+        f"Forgetting = {_fmt(_or_nan(forgetting, M), '.2f')} (paper); "
+        f"{_fmt(_or_nan(forgetting_common, M), '.2f')} (common variant)"
+    )
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- #
+# figures
+# --------------------------------------------------------------------------- #
+def _new_figure(figsize: tuple[float, float]):
+    # Figure + FigureCanvasAgg directly (no pyplot): always the Agg backend, never
+    # a display, and the caller's global matplotlib backend is left alone.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150, bbox_inches="tight", format="png")
+    return path
+
+
+def plot_recall_heatmap(
+    domains: Sequence[str], R: Any, path: str | os.PathLike, title: str | None = None
+) -> Path:
+    """Heat map of the recall matrix, cells annotated, grey where not evaluated."""
+    import matplotlib
+
+    M = _recall_matrix(R)
+    domains = _check_domains(domains, M)
+    T = M.shape[0]
+    side = max(4.0, 1.1 * T + 2.0)
+    fig = _new_figure((side + 1.0, side))
+    ax = fig.add_subplot(1, 1, 1)
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="lightgrey")
+    im = ax.imshow(np.ma.masked_invalid(M), cmap=cmap, vmin=0.0, vmax=100.0)
+    for l in range(T):
+        for t in range(T):
+            v = M[l, t]
+            if not math.isnan(v):
+                # dark cells (low recall in viridis) get white text
+                ax.text(t, l, f"{v:.1f}", ha="center", va="center",
+                        color="white" if v < 60 else "black", fontsize=9)
+    ax.set_xticks(range(T), labels=domains, rotation=30, ha="right")
+    ax.set_yticks(range(T), labels=[f"{k + 1}. {d}" for k, d in enumerate(domains)])
+    ax.set_xlabel("evaluated on")
+    ax.set_ylabel("after training on")
+    ax.set_title(title or "Recall@1 (%)")
+    cbar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    cbar.set_label("Recall@1 (%)")
+    return _save(fig, path)
+
+
+def plot_curves(domains: Sequence[str], R: Any, path: str | os.PathLike) -> Path:
+    """mR@1 and (paper) forgetting after each training step, in one figure."""
+    M = _recall_matrix(R)
+    domains = _check_domains(domains, M)
+    steps = np.arange(1, M.shape[0] + 1)
+    fig = _new_figure((max(5.0, 1.2 * len(steps) + 2.0), 4.0))
+    ax = fig.add_subplot(1, 1, 1)
+    # NaN (e.g. forgetting after step 1) leaves a gap; markers keep lone points visible
+    mr, fg = mean_recall_curve(M), forgetting_curve(M)
+    ax.plot(steps, mr, marker="o", label="mR@1")
+    ax.plot(steps, fg, marker="s", label="Forgetting (paper)")
+    finite = [v for v in mr + fg if not math.isnan(v)]
+    # 0..100 scale like the heat map; forgetting can be negative (backward transfer)
+    ax.set_ylim(min([0.0, *finite]) - 5.0, max([100.0, *finite]) + 5.0)
+    ax.set_xticks(steps, labels=[f"{k}\n{d}" for k, d in zip(steps, domains)])
+    ax.set_xlabel("after training step")
+    ax.set_ylabel("%")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="center right")
+    ax.set_title("mR@1 and forgetting after each step")
+    return _save(fig, path)
