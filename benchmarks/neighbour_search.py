@@ -21,14 +21,17 @@ import torch
 from kdfplus_pl.metrics import nearest_neighbours, nearest_neighbours_faiss
 
 
-def _time(fn, repeats: int) -> tuple[float, object]:
-    out = fn()  # warm-up (allocations, thread pools) not timed
-    times = []
+def _time_interleaved(fns: dict, repeats: int) -> tuple[dict, dict]:
+    """Median seconds per function. Calls are interleaved (a, b, c, a, b, c, ...)
+    so a change in machine load hits every contender alike."""
+    outs = {name: fn() for name, fn in fns.items()}  # warm-up, not timed
+    times: dict = {name: [] for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            outs[name] = fn()
+            times[name].append(time.perf_counter() - t0)
+    return {n: statistics.median(t) for n, t in times.items()}, outs
 
 
 def _raw_torch(q: torch.Tensor, db: torch.Tensor, k: int, chunk: int = 4096):
@@ -79,9 +82,16 @@ def main(argv=None) -> int:
     print(f"queries={args.queries} database={args.database} dim={args.dim} k={args.k} "
           f"repeats={args.repeats} threads={args.threads} torch={torch.__version__} faiss={faiss.__version__}")
 
-    t_torch, (d_t, i_t) = _time(lambda: nearest_neighbours(qt, dbt, args.k), args.repeats)
-    t_raw, _ = _time(lambda: _raw_torch(qt, dbt, args.k), args.repeats)
-    t_faiss, (d_f, i_f) = _time(lambda: nearest_neighbours_faiss(q, db, args.k), args.repeats)
+    med, outs = _time_interleaved(
+        {
+            "torch": lambda: nearest_neighbours(qt, dbt, args.k),
+            "raw": lambda: _raw_torch(qt, dbt, args.k),
+            "faiss": lambda: nearest_neighbours_faiss(q, db, args.k),
+        },
+        args.repeats,
+    )
+    t_torch, t_raw, t_faiss = med["torch"], med["raw"], med["faiss"]
+    (d_t, i_t), (d_f, i_f) = outs["torch"], outs["faiss"]
 
     identical, ties, wrong = compare_sets(q, db, i_t.numpy(), i_f.numpy())
     max_dd = float((d_t - d_f).abs().max())

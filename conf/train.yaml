@@ -44,6 +44,7 @@ batch:
 eval:
   batch_size: 256
   all_domains: false                        # true: also evaluate domains not seen yet (forward transfer)
+  untrained: true                           # score the initial network on every domain first (a floor)
 
 checkpoint:
   every_n_train_steps: null                 # mid-epoch checkpoints (null: one per epoch)

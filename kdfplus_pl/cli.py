@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import hydra
@@ -37,6 +38,10 @@ def config_dir() -> str:
 def _guarded(fn):
     def wrapper(cfg: DictConfig):
         logging.getLogger("kdfplus_pl").setLevel(logging.INFO)
+        # Lightning's per-Trainer banners (GPU available, tips) repeat for every domain: keep warnings only.
+        warnings.filterwarnings("ignore", message=".*LeafSpec.*")  # lightning 2.6 on torch 2.13, harmless
+        for name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda"):
+            logging.getLogger(name).setLevel(logging.WARNING)
         try:
             return fn(cfg)
         except KdfError as exc:

@@ -18,7 +18,6 @@ All recalls are in **percent** (0-100).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 

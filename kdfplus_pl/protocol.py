@@ -144,6 +144,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         print(f"[kdfplus] preparing domain '{d['name']}'", flush=True)
         stores.append(prepare_domain(d, cfg.data))
 
+    # The initial weights come from the seed alone, whatever ran before in this process.
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = build_module(cfg)
     R: list[list[float | None]] = [[None] * T for _ in range(T)]
     R1pct: list[list[float | None]] = [[None] * T for _ in range(T)]
@@ -159,6 +161,15 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         step_offset = int(state["step_offset"])
         batch_history = state.get("batch_history", {})
         print(f"[kdfplus] resuming after step {done + 1}/{T} ({names[done]}) from {run_dir}", flush=True)
+
+    if done < 0:
+        untrained = None
+        if cfg.eval.untrained:
+            # The initial network's scores: the floor that training must lift (docs/choices.md).
+            untrained = [float(evaluate_domain(module, st, cfg.eval.batch_size, progress_bar)["recall_at_1"]) for st in stores]
+            print("[kdfplus] untrained R@1: " + ", ".join(f"{n}={u:.1f}" for n, u in zip(names, untrained)), flush=True)
+    else:
+        untrained = state.get("untrained_recall_at_1")
 
     loggers = _make_loggers(cfg, run_dir)
     module.protocol_loggers = loggers
@@ -215,6 +226,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "recall_at_1pct": R1pct,
             "step_offset": step_offset,
             "batch_history": batch_history,
+            "untrained_recall_at_1": untrained,
             "torch_rng": torch.get_rng_state(),
         }
         atomic_torch_save(ckpt, run_dir / "protocol" / f"step_{t}.pt")
@@ -226,7 +238,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     finished = done + 1
     summary: dict[str, Any] = {"run_dir": str(run_dir), "completed_steps": finished, "domains": names}
     if finished == T:
-        summary = write_results_json(
+        results = write_results_json(
             run_dir / "results.json",
             domains=names,
             recall_at_1=R,
@@ -235,21 +247,20 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             backbone=cfg.backbone.name,
             seed=int(cfg.seed),
             config=OmegaConf.to_container(cfg, resolve=True),
-            extra={"batch_size_history": batch_history, "run_dir": str(run_dir)},
+            extra={"batch_size_history": batch_history, "run_dir": str(run_dir), "untrained_recall_at_1": untrained,
+                   "wall_time_s": time.perf_counter() - t_start},
         )
+        summary.update(results)
         plot_recall_heatmap(names, R, run_dir / "recall_matrix.png", title=f"{cfg.method.name} / {cfg.backbone.name}: Recall@1")
         plot_curves(names, R, run_dir / "curves.png")
         print(format_recall_table(names, R), flush=True)
         print(f"[kdfplus] results: {run_dir / 'results.json'}  heatmap: {run_dir / 'recall_matrix.png'}", flush=True)
     else:
         print(f"[kdfplus] stopped after step {finished}/{T} (protocol.stop_after); rerun without it to continue.", flush=True)
-        rows = [r for r in R[:finished]]
-        if finished >= 1:
-            sub = [r[:finished] for r in rows]
-            summary["mean_recall_at_1"] = mean_recall_at_1(sub)
-            summary["forgetting"] = forgetting(sub) if finished > 1 else float("nan")
+        sub = [row[:finished] for row in R[:finished]]
         summary["recall_at_1"] = R
-    wall = time.perf_counter() - t_start
-    summary["wall_time_s"] = wall
-    print(f"[kdfplus] wall time {wall:.0f} s", flush=True)
+        summary["mean_recall_at_1"] = mean_recall_at_1(sub)
+        summary["forgetting"] = forgetting(sub) if finished > 1 else float("nan")
+    summary["wall_time_s"] = time.perf_counter() - t_start
+    print(f"[kdfplus] wall time {summary['wall_time_s']:.0f} s", flush=True)
     return summary

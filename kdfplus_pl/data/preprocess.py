@@ -138,10 +138,14 @@ def remove_ground_ransac(
     offsets = -np.einsum("ij,ij->i", normals, anchors)  # plane: n.x + d = 0
 
     score_pts = xyz if n <= _RANSAC_SCORE_POINTS else xyz[rng.integers(0, n, size=_RANSAC_SCORE_POINTS)]
-    dist = score_pts @ normals.T.astype(np.float32)  # (m, k) signed, before the offset
-    dist += offsets.astype(np.float32)
+    # (k, m) point-plane distances, one contiguous row per candidate. einsum, not @:
+    # a multi-threaded BLAS call is ~10x slower here when the cores are shared
+    # (DataLoader workers), and this product is small enough for one core.
+    # The (3, m) layout matters: einsum over "kj,jm" vectorises, "kj,mj" is ~10x slower.
+    dist = np.einsum("kj,jm->km", normals.astype(np.float32), np.ascontiguousarray(score_pts.T))
+    dist += offsets.astype(np.float32)[:, None]
     np.abs(dist, out=dist)
-    best = int(np.argmax(np.count_nonzero(dist <= distance, axis=0)))
+    best = int(np.argmax(np.count_nonzero(dist <= distance, axis=1)))
     normal, offset = normals[best], offsets[best]
 
     inl = np.abs(xyz @ normal.astype(np.float32) + np.float32(offset)) <= distance
@@ -150,7 +154,7 @@ def remove_ground_ransac(
         sel = xyz[inl]
         c = sel.mean(axis=0, dtype=np.float64)
         x = (sel - c.astype(np.float32)).astype(np.float64)
-        _, vecs = np.linalg.eigh(x.T @ x)
+        _, vecs = np.linalg.eigh(np.einsum("ij,ik->jk", x, x))  # 3x3 scatter, no BLAS threads
         ref = vecs[:, 0]
         if abs(ref[2]) >= cos_max:
             inl = np.abs(xyz @ ref.astype(np.float32) + np.float32(-ref @ c)) <= distance
@@ -362,6 +366,7 @@ def preprocess_scan(
     if cfg.voxel_size is None:
         xyz = downsample_to_count(xyz, cfg.num_points, rng)
     else:
+        # Fixed edge: a random subset if it leaves more than num_points voxels, padded if fewer.
         xyz = _pad_to(voxel_downsample(xyz, float(cfg.voxel_size)), cfg.num_points, rng)
 
     if cfg.normalise == "max_abs":

@@ -81,7 +81,7 @@ SENSORS: dict[str, SensorSpec] = {
 # Sizes: tiny for tests (built once per test session), default for the demo.
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {"traversals": 3, "scans_per_traversal": 36, "route_length": 360.0, "test_regions": 2, "density": 1.2},
-    "default": {"traversals": 4, "scans_per_traversal": 150, "route_length": 900.0, "test_regions": 3, "density": 2.0},
+    "default": {"traversals": 4, "scans_per_traversal": 150, "route_length": 900.0, "test_regions": 2, "density": 2.0},
     "large": {"traversals": 6, "scans_per_traversal": 400, "route_length": 2400.0, "test_regions": 4, "density": 3.0},
 }
 
@@ -285,7 +285,7 @@ class SyntheticSource:
         # Test regions: squares centred on evenly spread points of the loop.
         region_s = (np.arange(sz["test_regions"]) + rng.uniform(0.2, 0.8)) * length / sz["test_regions"]
         region_c, _, _ = self._frame(route, arc, region_s)
-        half = 0.045 * length + 10.0
+        half = 0.03 * length + 8.0  # about 15% of the loop held out in 2 regions
 
         clouds, positions, runs, stamps = [], [], [], []
         bar = tqdm(total=sz["traversals"] * n_scan, desc=f"simulating {self.names['world']}", leave=False)

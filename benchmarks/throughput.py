@@ -1,0 +1,75 @@
+"""Training throughput (clouds/s) and the share of step time spent waiting on data.
+
+Runs real training steps of the protocol's module on the first domain's store,
+through Lightning, and times each step from the callback hooks: the gap
+between one batch's end and the next batch's start is data loading (fetch +
+collation); the rest is compute. Prints one line per configuration.
+
+    python benchmarks/throughput.py                       # demo-sized settings
+    python benchmarks/throughput.py backbone=pointnetvlad data.preprocess.num_points=4096
+
+Any Hydra override of `kdfplus-train` is accepted.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import lightning as L
+import torch
+from hydra import compose, initialize_config_dir
+
+from kdfplus_pl.cli import config_dir
+from kdfplus_pl.config import domain_configs
+from kdfplus_pl.data.datamodule import DomainDataModule
+from kdfplus_pl.data.prepare import prepare_domain
+from kdfplus_pl.protocol import build_module
+
+
+class StepTimer(L.Callback):
+    def __init__(self, warmup: int = 2):
+        self.warmup = warmup
+        self.compute = 0.0
+        self.wait = 0.0
+        self.clouds = 0
+        self._end = None
+        self._start = None
+        self.steps = 0
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        self._start = time.perf_counter()
+        if self._end is not None and batch_idx >= self.warmup:
+            self.wait += self._start - self._end
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self._end = time.perf_counter()
+        if batch_idx >= self.warmup:
+            self.compute += self._end - self._start
+            self.clouds += len(batch["clouds"])
+            self.steps += 1
+
+
+def main(overrides: list[str]) -> None:
+    torch.set_num_threads(max(torch.get_num_threads(), 1))
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose("train", overrides=["experiment=demo", *overrides])
+    store = prepare_domain(domain_configs(cfg)[0], cfg.data)
+    module = build_module(cfg)
+    batch_size = int(cfg.batch.get("benchmark_size", 32))
+    dm = DomainDataModule(store, 0, batch_start=batch_size, seed=cfg.seed)
+    timer = StepTimer()
+    trainer = L.Trainer(max_epochs=1, limit_train_batches=12, accelerator="cpu", logger=False,
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                        callbacks=[timer])
+    trainer.fit(module, datamodule=dm)
+    total = timer.compute + timer.wait
+    print(
+        f"backbone={cfg.backbone.name} points={store.num_points} batch={batch_size} threads={torch.get_num_threads()}: "
+        f"{timer.clouds / total:.1f} clouds/s, data wait {100 * timer.wait / total:.1f}% of step time "
+        f"({timer.steps} timed steps)"
+    )
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

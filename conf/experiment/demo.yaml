@@ -1,0 +1,16 @@
+# @package _global_
+# The README's main job: the 4-step protocol on the embedded synthetic benchmark, fine-tuning,
+# trimmed to fit a 2-core laptop CPU in under 15 minutes. NOT the paper's sizes: a reduced
+# PointNetVLAD (pointnetvlad_small), fewer points per cloud and fewer epochs; see docs/choices.md.
+defaults:
+  - override /backbone: pointnetvlad_small
+  - override /trainer: demo
+
+data:
+  preset: default
+  preprocess:
+    num_points: 512
+
+optim:
+  lr: 1.0e-3            # with 6 epochs instead of 60, the paper's 1e-4 barely moves (docs/choices.md)
+  lr_milestones: [4]    # the paper drops at half-time (30 of 60); here after 4 of 6

@@ -1,0 +1,49 @@
+"""Shared fixtures: the real config tree composed with test overrides; tiny stores built once per session."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+
+from kdfplus_pl.cli import config_dir
+
+os.environ.setdefault("WANDB_MODE", "disabled")
+
+TINY = [
+    "data.preset=tiny",
+    "data.preprocess.num_points=256",
+    "backbone=pointnetvlad_small",
+    "trainer=tiny",
+    "trainer.accelerator=cpu",
+    "logger=csv",
+]
+
+
+@pytest.fixture(scope="session")
+def data_root(tmp_path_factory):
+    """One data folder for the whole session, so each tiny store is generated once."""
+    return tmp_path_factory.mktemp("stores")
+
+
+@pytest.fixture(scope="session")
+def compose_cfg(data_root):
+    def _compose(*overrides: str, tiny: bool = True):
+        GlobalHydra.instance().clear()
+        with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+            cfg = compose("train", overrides=[*(TINY if tiny else []), f"data.root={data_root}", *overrides])
+        GlobalHydra.instance().clear()
+        return cfg
+
+    return _compose
+
+
+@pytest.fixture(scope="session")
+def tiny_stores(compose_cfg):
+    from kdfplus_pl.config import domain_configs
+    from kdfplus_pl.data.prepare import prepare_domain
+
+    cfg = compose_cfg()
+    return [prepare_domain(d, cfg.data) for d in domain_configs(cfg)]

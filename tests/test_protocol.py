@@ -1,0 +1,85 @@
+"""Integration: the tiny 4-domain protocol end to end, determinism, resume, logs."""
+
+import csv
+import json
+
+import pytest
+
+from kdfplus_pl.metrics import forgetting, mean_recall_at_1
+from kdfplus_pl.protocol import run
+
+
+@pytest.fixture(scope="module")
+def full_run(compose_cfg, tiny_stores, tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    cfg = compose_cfg(f"output.root={out}")
+    return run(cfg), cfg
+
+
+def _results(summary):
+    from pathlib import Path
+
+    return json.loads((Path(summary["run_dir"]) / "results.json").read_text())
+
+
+def test_results_json(full_run):
+    summary, cfg = full_run
+    res = _results(summary)
+    assert res["domains"] == ["oxford_like", "dcc_like", "riverside_like", "inhouse_like"]
+    R = res["recall_at_1"]
+    assert len(R) == 4 and all(len(r) == 4 for r in R)
+    for l in range(4):
+        for t in range(4):
+            assert (R[l][t] is None) == (t > l)  # only domains seen so far are evaluated
+            if R[l][t] is not None:
+                assert 0.0 <= R[l][t] <= 100.0
+    assert res["mean_recall_at_1"] == pytest.approx(mean_recall_at_1(R))
+    assert res["forgetting"] == pytest.approx(forgetting(R))
+    assert "forgetting_common" in res
+    assert res["method"] == "finetune" and res["backbone"] == "pointnetvlad_small" and res["seed"] == 0
+    assert res["config"]["optim"]["lr"] == 1e-4  # the paper's training settings are the defaults
+    from pathlib import Path
+
+    png = Path(summary["run_dir"]) / "recall_matrix.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_one_logger_with_protocol_level_steps(full_run):
+    from pathlib import Path
+
+    summary, _ = full_run
+    rows = list(csv.DictReader(open(Path(summary["run_dir"]) / "logs" / "metrics.csv")))
+    train_rows = [r for r in rows if r.get("loss/pr")]
+    by_domain = {}
+    for r in train_rows:
+        by_domain.setdefault(int(float(r["domain"])), []).append(int(r["step"]))
+    assert sorted(by_domain) == [0, 1, 2, 3]
+    # Domain k's steps come after domain k-1's: one protocol-level x-axis.
+    for k in range(1, 4):
+        assert min(by_domain[k]) >= max(by_domain[k - 1])
+    assert any(r.get("recall_at_1/inhouse_like") for r in rows)
+
+
+def test_same_seed_same_numbers(full_run, compose_cfg, tmp_path):
+    summary, _ = full_run
+    again = run(compose_cfg(f"output.root={tmp_path}"))
+    assert _results(again)["recall_at_1"] == _results(summary)["recall_at_1"]
+
+
+def test_resume_after_stop_gives_same_numbers(full_run, compose_cfg, tmp_path):
+    summary, _ = full_run
+    partial = run(compose_cfg(f"output.root={tmp_path}", "protocol.stop_after=2"))
+    assert partial["completed_steps"] == 2
+    assert not list(tmp_path.glob("*/results.json"))
+    resumed = run(compose_cfg(f"output.root={tmp_path}"))
+    assert resumed["run_dir"] == partial["run_dir"]  # same deterministic folder
+    assert _results(resumed)["recall_at_1"] == _results(summary)["recall_at_1"]
+    # A rerun of a finished run trains nothing and reports the same numbers.
+    again = run(compose_cfg(f"output.root={tmp_path}"))
+    assert _results(again)["recall_at_1"] == _results(summary)["recall_at_1"]
+
+
+def test_fast_dev_run_smoke(compose_cfg, tiny_stores, tmp_path):
+    summary = run(compose_cfg(f"output.root={tmp_path}", "trainer=smoke"))
+    assert summary["completed_steps"] == 4
+    assert summary["mean_recall_at_1"] >= 0

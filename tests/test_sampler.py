@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+
+from kdfplus_pl.callbacks import BatchExpansion
+from kdfplus_pl.data.sampler import PairBatchSampler
+from kdfplus_pl.data.tuples import build_tuples
+from kdfplus_pl.errors import ConfigError
+
+
+@pytest.fixture
+def positives():
+    rng = np.random.default_rng(0)
+    pos = np.concatenate([np.stack([np.arange(60) * 3.0, rng.normal(0, 1, 60)], 1) for _ in range(3)])
+    pos = np.concatenate([pos, [[1e4, 1e4]]])  # one cloud without positives
+    return build_tuples(pos, 10.0, 20.0)[0]
+
+
+def test_batches_are_pairs_of_positives(positives):
+    s = PairBatchSampler(positives, batch_size=16, seed=0)
+    batches = list(s)
+    assert all(len(b) >= 16 for b in batches[:-1]) and len(batches[-1]) >= 4
+    seen = [i for b in batches for i in b[0::2]]
+    for b in batches:
+        for a, p in zip(b[0::2], b[1::2]):
+            assert p in set(positives.row(a))
+    assert 180 not in {i for b in batches for i in b}  # no positives: never sampled
+    assert len(seen) == len(set(seen))  # each anchor once per epoch
+
+
+def test_order_depends_only_on_seed_and_epoch(positives):
+    a, b = PairBatchSampler(positives, 16, seed=3), PairBatchSampler(positives, 16, seed=3)
+    assert list(a) == list(b)
+    a.set_epoch(1)
+    assert list(a) != list(b)
+    assert list(PairBatchSampler(positives, 16, seed=4)) != list(b)
+
+
+def test_state_dict_resumes_mid_epoch(positives):
+    s = PairBatchSampler(positives, 16, seed=1)
+    s.set_epoch(2)
+    full = list(s)
+    state = s.state_dict(position=3)
+    fresh = PairBatchSampler(positives, 99, seed=0)
+    fresh.load_state_dict(state)
+    fresh.set_epoch(2)
+    assert len(fresh) == len(full) - 3
+    assert list(fresh) == full[3:]
+    assert fresh.batch_size == 16 and list(fresh) == full  # the next pass is a normal epoch again
+
+
+class _FakeTrainer:
+    fast_dev_run = False
+
+    class fit_loop:
+        class epoch_loop:
+            class batch_progress:
+                class current:
+                    processed = 0
+
+
+def test_batch_expansion_schedule(positives):
+    s = PairBatchSampler(positives, 16, seed=0)
+    cb = BatchExpansion(s, start=16, rate=1.4, limit=256, threshold=0.7)
+    sizes = [16]
+    for _ in range(11):
+        cb.on_train_epoch_start(_FakeTrainer, None)
+        cb.on_train_batch_end(_FakeTrainer, None, {"num_triplets": 10, "num_nonzero": 5}, None, 0)
+        cb.on_train_epoch_end(_FakeTrainer, object())
+        sizes.append(s.batch_size)
+    assert sizes == [16, 22, 30, 42, 58, 81, 113, 158, 221, 256, 256, 256]
+    cb.on_train_epoch_start(_FakeTrainer, None)
+    cb.on_train_batch_end(_FakeTrainer, None, {"num_triplets": 10, "num_nonzero": 8}, None, 0)
+    s.batch_size = 30
+    cb.on_train_epoch_end(_FakeTrainer, object())
+    assert s.batch_size == 30  # 80% active: no growth
+
+
+@pytest.mark.parametrize("kw,match", [({"limit": 8}, "below batch.start"), ({"rate": 0.5}, "rate"), ({"start": 1}, "at least 2")])
+def test_bad_batch_settings(positives, kw, match):
+    with pytest.raises(ConfigError, match=match):
+        BatchExpansion(PairBatchSampler(positives, 16, 0), **kw)
