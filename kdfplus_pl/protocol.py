@@ -103,12 +103,14 @@ def build_module(cfg: DictConfig) -> ContinualLPRModule:
     )
 
 
-def _make_loggers(cfg: DictConfig, run_dir: Path) -> list:
+def _make_loggers(cfg: DictConfig, run_dir: Path, resume_step: int | None) -> list:
+    """One logger object per configured backend, shared by every domain's training."""
     loggers = []
     for name, spec in (cfg.get("logger") or {}).items():
         if spec is None:
             continue
-        loggers.append(instantiate(spec, save_dir=str(run_dir)))
+        extra = {"keep_until_step": resume_step} if "ResumableCSVLogger" in str(spec.get("_target_", "")) else {}
+        loggers.append(instantiate(spec, save_dir=str(run_dir), **extra))
     return loggers
 
 
@@ -171,7 +173,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     else:
         untrained = state.get("untrained_recall_at_1")
 
-    loggers = _make_loggers(cfg, run_dir)
+    loggers = _make_loggers(cfg, run_dir, resume_step=step_offset if done >= 0 else None)
     module.protocol_loggers = loggers
     for t in range(done + 1, min(stop_after, T)):
         t_dom = time.perf_counter()

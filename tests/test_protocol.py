@@ -83,3 +83,14 @@ def test_fast_dev_run_smoke(compose_cfg, tiny_stores, tmp_path):
     summary = run(compose_cfg(f"output.root={tmp_path}", "trainer=smoke"))
     assert summary["completed_steps"] == 4
     assert summary["mean_recall_at_1"] >= 0
+
+
+def test_resumed_run_keeps_the_logs_of_finished_domains(compose_cfg, tiny_stores, tmp_path):
+    partial = run(compose_cfg(f"output.root={tmp_path}", "protocol.stop_after=2", "eval.untrained=false"))
+    log_file = tmp_path / partial["run_dir"].split("/")[-1] / "logs" / "metrics.csv"
+    before = [r for r in csv.DictReader(open(log_file)) if r.get("loss/pr")]
+    run(compose_cfg(f"output.root={tmp_path}", "eval.untrained=false"))
+    after = [r for r in csv.DictReader(open(log_file)) if r.get("loss/pr")]
+    domains = sorted({int(float(r["domain"])) for r in after})
+    assert domains == [0, 1, 2, 3]
+    assert [r["loss/pr"] for r in after[: len(before)]] == [r["loss/pr"] for r in before]

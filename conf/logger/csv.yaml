@@ -1,4 +1,4 @@
 csv:
-  _target_: lightning.pytorch.loggers.CSVLogger
+  _target_: kdfplus_pl.loggers.ResumableCSVLogger
   name: logs
   version: ""

@@ -1,0 +1,57 @@
+"""Bad configs stop with one clear message, before any training starts."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra.errors import ConfigCompositionException, MissingConfigException
+
+from kdfplus_pl.errors import ConfigError
+from kdfplus_pl.protocol import run
+
+
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        ("loss.margin=-0.2", "loss.margin=-0.2 is negative"),
+        ("batch.limit=8", "batch.limit=8 is below batch.start=16"),
+        ("batch.rate=0.5", "batch.rate=0.5 must be >= 1"),
+        ("protocol.stop_after=7", "protocol.stop_after=7 must be between 1 and the number of domains"),
+        ("optim.lr=0", "optim.lr=0"),
+    ],
+)
+def test_out_of_range_values_fail_before_training(compose_cfg, tmp_path, override, match):
+    cfg = compose_cfg(f"output.root={tmp_path}", override)
+    with pytest.raises(ConfigError, match=match):
+        run(cfg)
+    assert not list(tmp_path.rglob("*.ckpt")) and not list(tmp_path.rglob("progress.json"))
+
+
+def test_a_typo_in_a_key_is_refused_by_composition(compose_cfg):
+    with pytest.raises(ConfigCompositionException, match="margn"):
+        compose_cfg("loss.margn=0.3")
+
+
+def test_an_unknown_group_option_lists_the_choices(compose_cfg):
+    with pytest.raises(MissingConfigException, match="finetune"):
+        compose_cfg("method=fine_tune")
+
+
+def test_unknown_synthetic_world_names_the_choices(compose_cfg, tmp_path):
+    cfg = compose_cfg(f"output.root={tmp_path}", "protocol.domains.oxford_like.source.world=mars")
+    with pytest.raises(ConfigError, match="world='mars' is unknown. Choose one of"):
+        run(cfg)
+
+
+def test_console_script_prints_one_clear_message(tmp_path):
+    exe = Path(sys.executable).with_name("kdfplus-train")
+    env = {**os.environ, "WANDB_MODE": "disabled"}
+    proc = subprocess.run(
+        [str(exe), "loss.margin=-1", f"output.root={tmp_path}", "data.preset=tiny", f"data.root={tmp_path}/d"],
+        capture_output=True, text=True, env=env, timeout=120,
+    )
+    assert proc.returncode == 2
+    assert "kdfplus: error: loss.margin=-1" in proc.stderr
+    assert "Traceback" not in proc.stderr
