@@ -94,3 +94,12 @@ def test_resumed_run_keeps_the_logs_of_finished_domains(compose_cfg, tiny_stores
     domains = sorted({int(float(r["domain"])) for r in after})
     assert domains == [0, 1, 2, 3]
     assert [r["loss/pr"] for r in after[: len(before)]] == [r["loss/pr"] for r in before]
+
+
+def test_eval_command_scores_the_latest_model(full_run):
+    from kdfplus_pl.evaluate import evaluate_run
+
+    summary, cfg = full_run
+    scores = evaluate_run(cfg)
+    last_row = _results(summary)["recall_at_1"][-1]
+    assert [scores[d]["recall_at_1"] for d in summary["domains"]] == pytest.approx(last_row)

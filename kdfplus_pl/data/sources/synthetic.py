@@ -293,7 +293,7 @@ class SyntheticSource:
             trng = np.random.default_rng([self.seed, 777, t])
             world = self._traversal_world(objs, t, sz["density"])
             tree = cKDTree(world[:, :2])
-            reverse = t % 2 == 1
+            reverse = t % 4 == 3  # one reverse pass in four traversals
             spacing = length / n_scan
             s = trng.uniform(0, length) + np.cumsum(spacing * trng.uniform(0.8, 1.2, n_scan)) * (-1 if reverse else 1)
             pos, tangent, normal = self._frame(route, arc, s)
