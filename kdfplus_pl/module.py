@@ -59,16 +59,22 @@ class ContinualLPRModule(L.LightningModule):
 
     @torch.no_grad()
     def embed(self, loader, progress: bool = False, desc: str = "embedding") -> torch.Tensor:
-        """Descriptors of every batch of an eval loader, in loader order (eval mode, no augmentation)."""
+        """Descriptors of an eval loader's samples, ordered by sample index (eval mode, no augmentation).
+
+        Gathered with a torchmetrics state, so under DDP every rank ends with all rows.
+        """
         from tqdm.auto import tqdm
+
+        from kdfplus_pl.metrics import EmbeddingCollector
 
         was_training = self.training
         self.eval()
-        chunks = []
+        collector = EmbeddingCollector().to(self.device)
         for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
-            chunks.append(self.backbone(batch["clouds"].to(self.device))["embedding"].float().cpu())
+            emb = self.backbone(batch["clouds"].to(self.device))["embedding"].float()
+            collector.update(emb, batch["index"].to(self.device))
         self.train(was_training)
-        return torch.cat(chunks)
+        return collector.compute()[0].cpu()
 
     # --------------------------------------------------------------- training
     def _augment(self, clouds: torch.Tensor) -> torch.Tensor:

@@ -281,6 +281,6 @@ def plot_curves(domains: Sequence[str], R: Any, path: str | os.PathLike) -> Path
     ax.set_xlabel("after training step")
     ax.set_ylabel("%")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="center right")
+    ax.legend(loc="best")
     ax.set_title("mR@1 and forgetting after each step")
     return _save(fig, path)

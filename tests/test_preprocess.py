@@ -23,10 +23,10 @@ from kdfplus_pl.data.preprocess import (
     voxel_keys,
 )
 from kdfplus_pl.data.scans import read_xyzr_bin
+from shared_data import SHARED, KITTI_DIR
+
 from kdfplus_pl.errors import ConfigError, DataError
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-KITTI_DIR = SHARED / "scancontext_kitti00" / "sample_data" / "KITTI" / "00" / "velodyne"
 KITTI_GROUND_Z = -1.73  # HDL-64E mounted 1.73 m above the road in KITTI's Velodyne frame
 
 

@@ -15,13 +15,10 @@ from kdfplus_pl.data.scans import (
     read_pointnetvlad_bin,
     read_xyzr_bin,
 )
+from shared_data import SHARED, KITTI_DIR, NCLT_DIR, SSC_DIR
+
 from kdfplus_pl.errors import DataError, KdfError
 
-# Real, non-commercial samples live beside the repo, never inside it.
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-KITTI_DIR = SHARED / "scancontext_kitti00" / "sample_data" / "KITTI" / "00" / "velodyne"
-NCLT_DIR = SHARED / "scancontext_kitti00" / "sample_data" / "NCLT" / "2012-01-15" / "velodyne_sync"
-SSC_DIR = SHARED / "ssc_kitti_pair" / "data"
 
 
 def _need(path: Path) -> Path:

@@ -12,5 +12,5 @@ data:
     num_points: 512
 
 optim:
-  lr: 1.0e-3            # with 6 epochs instead of 60, the paper's 1e-4 barely moves (docs/choices.md)
-  lr_milestones: [4]    # the paper drops at half-time (30 of 60); here after 4 of 6
+  lr: 1.0e-3            # with 20 epochs instead of 60, the paper's 1e-4 barely moves (docs/choices.md)
+  lr_milestones: [10]   # the paper drops at half-time (30 of 60); here after 10 of 20

@@ -1,5 +1,5 @@
 _target_: lightning.Trainer
-max_epochs: 6
+max_epochs: 20
 accelerator: cpu
 devices: 1
 enable_progress_bar: true
