@@ -1,8 +1,12 @@
 """ContinualLPRModule: the one LightningModule every method trains with.
 
-It holds the student backbone and the method's parts. Each training step
-computes the place-recognition loss (batch-hard triplet) on the current-domain
-samples, asks every part for its extra terms, and logs each term. Logging goes
+It holds the student backbone, the frozen teacher snapshot of the previous step
+(when a part needs one), the loss-prediction head (when memory sampling is
+loss-aware) and the method's parts. Each training step computes the
+place-recognition loss (batch-hard triplet) on the current-domain samples, the
+head's MSE on those samples' own losses, the teacher's embeddings of the memory
+samples once (they serve every part), asks every part for its extra terms, and
+logs each term. Logging goes
 straight to the protocol's logger objects with a *protocol-level* step
 (``step_offset`` + this domain's step), because a new Trainer per domain
 restarts ``global_step`` and the curves of domain 2 must follow domain 1's.
@@ -18,8 +22,11 @@ from torch import nn
 
 from kdfplus_pl.data.augment import augment_batch
 from kdfplus_pl.data.datamodule import geometric_masks
+import copy
+
 from kdfplus_pl.losses import BatchHardTripletLoss
-from kdfplus_pl.methods.base import MethodPart
+from kdfplus_pl.methods.compose import Method
+from kdfplus_pl.models.loss_head import LossHead, loss_head_mse
 
 
 class ContinualLPRModule(L.LightningModule):
@@ -34,7 +41,7 @@ class ContinualLPRModule(L.LightningModule):
         lr_gamma: float = 0.1,
         augment: bool = True,
         seed: int = 0,
-        parts: Sequence[MethodPart] = (),
+        method: Method | None = None,
         log_every_n_steps: int = 10,
     ):
         super().__init__()
@@ -46,12 +53,40 @@ class ContinualLPRModule(L.LightningModule):
         self.lr_gamma = float(lr_gamma)
         self.augment = bool(augment)
         self.seed = int(seed)
-        self.parts = list(parts)
+        self.method = method or Method(name="finetune")
+        self.parts = list(self.method.parts)
+        head = self.method.loss_head
+        self.loss_head = LossHead(backbone.gem_dim, hidden=int(head.get("hidden", 128))) if head else None
+        self.head_lr_scale = float(head.get("lr_scale", 0.5)) if head else 1.0
+        self.teacher: nn.Module | None = None
         self.log_every_n_steps = int(log_every_n_steps)
         # Set by the protocol before each domain.
         self.domain_id = 0
         self.step_offset = 0
         self.protocol_loggers: list = []
+
+    # ---------------------------------------------------------------- teacher
+    def snapshot_teacher(self) -> None:
+        """Freeze a copy of the student as the teacher of the coming domain."""
+        self.teacher = copy.deepcopy(self.backbone)
+        for p in self.teacher.parameters():
+            p.requires_grad_(False)
+        self.teacher.eval()
+
+    def train(self, mode: bool = True):
+        # fit() puts the whole module in train mode; the teacher's BatchNorm statistics must not move.
+        super().train(mode)
+        if self.teacher is not None:
+            self.teacher.eval()
+        return self
+
+    def on_train_epoch_start(self) -> None:
+        if self.teacher is not None:
+            self.teacher.eval()
+
+    def student_state_dict(self) -> dict[str, torch.Tensor]:
+        """Everything but the teacher (it is re-snapshotted from the student at the next domain start)."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("teacher.")}
 
     # ------------------------------------------------------------------ model
     def forward(self, clouds: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -85,20 +120,36 @@ class ContinualLPRModule(L.LightningModule):
         gen.manual_seed((self.seed * 1_000_003 + self.domain_id * 10_007 + int(self.global_step)) % (2**63))
         return augment_batch(clouds, gen)
 
-    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, Any]:
+    @staticmethod
+    def _merge(batch: dict) -> dict[str, torch.Tensor]:
+        """Experience replay hands {"cur": ..., "mem": ...}: one forward pass over both."""
+        if "cur" in batch:
+            return {k: torch.cat([batch["cur"][k], batch["mem"][k]]) for k in batch["cur"]}
+        return batch
+
+    def training_step(self, batch: dict, batch_idx: int) -> dict[str, Any]:
+        batch = self._merge(batch)
         clouds = self._augment(batch["clouds"])
         out = self.backbone(clouds)
         pos_mask, neg_mask = geometric_masks(batch)
-        current = ~batch["is_memory"]
-        # L_PR on current-domain samples only (the paper's rule; memory samples serve KD/rehearsal).
-        cur_idx = torch.nonzero(current, as_tuple=False).squeeze(1)
-        sub_pos = pos_mask[cur_idx][:, cur_idx]
-        sub_neg = neg_mask[cur_idx][:, cur_idx]
-        pr = self.criterion(out["embedding"][cur_idx], sub_pos, sub_neg)
-        out["triplet"] = pr
-        out["current_index"] = cur_idx
-        out["pos_mask"], out["neg_mask"] = pos_mask, neg_mask
+        is_mem = batch["is_memory"]
+        cur_idx = torch.nonzero(~is_mem, as_tuple=False).squeeze(1)
+        mem_idx = torch.nonzero(is_mem, as_tuple=False).squeeze(1)
+        # L_PR on current-domain samples only (the paper's rule; memory samples serve KD and rehearsal).
+        pr = self.criterion(out["embedding"][cur_idx], pos_mask[cur_idx][:, cur_idx], neg_mask[cur_idx][:, cur_idx])
+        out.update(triplet=pr, current_index=cur_idx, memory_index=mem_idx, pos_mask=pos_mask, neg_mask=neg_mask)
         terms: dict[str, torch.Tensor] = {"pr": pr.loss}
+        if self.loss_head is not None:
+            pred = self.loss_head(out["gem"][cur_idx])
+            terms["loss_head"] = loss_head_mse(pred, pr.per_sample, pr.valid)
+        if self.teacher is not None:
+            # The teacher's embeddings of the memory batch, computed once, serve L_KD and L_Rehearsal.
+            with torch.no_grad():
+                if self.method.teacher_on_current:
+                    out["teacher_all"] = self.teacher(clouds)["embedding"]
+                    out["teacher_memory"] = out["teacher_all"][mem_idx]
+                elif mem_idx.numel():
+                    out["teacher_memory"] = self.teacher(clouds[mem_idx])["embedding"]
         for part in self.parts:
             terms.update(part.loss(self, batch, out))
         total = torch.stack(list(terms.values())).sum()
@@ -106,14 +157,31 @@ class ContinualLPRModule(L.LightningModule):
             "loss/total": total.detach(),
             **{f"loss/{k}": v.detach() for k, v in terms.items()},
             "triplets/active_fraction": torch.tensor(pr.nonzero_fraction),
-            "batch_size": torch.tensor(float(len(batch["clouds"]))),
+            "batch_size": torch.tensor(float(len(clouds))),
+            "memory_samples": torch.tensor(float(mem_idx.numel())),
             "embedding_norm": out["embedding"].detach().norm(dim=1).mean(),
         }
+        if "rehearsal_active" in out:
+            stats["rehearsal/active_fraction"] = torch.tensor(out["rehearsal_active"])
         self.log("loss", total.detach(), prog_bar=True, logger=False, batch_size=len(clouds))
         self.log("active", pr.nonzero_fraction, prog_bar=True, logger=False, batch_size=len(clouds))
         if self.protocol_loggers and self.global_step % self.log_every_n_steps == 0 and not self.trainer.fast_dev_run:
             self.log_protocol({k: float(v) for k, v in stats.items()} | {"lr": self.optimizers().param_groups[0]["lr"]})
         return {"loss": total, "num_triplets": pr.num_triplets, "num_nonzero": pr.num_nonzero}
+
+    @torch.no_grad()
+    def predict_losses(self, loader) -> torch.Tensor:
+        """The loss head's predictions for every sample of a loader (eval mode, no augmentation)."""
+        from kdfplus_pl.metrics import EmbeddingCollector
+
+        was_training = self.training
+        self.eval()
+        collector = EmbeddingCollector().to(self.device)
+        for batch in loader:
+            gem = self.backbone(batch["clouds"].to(self.device))["gem"]
+            collector.update(self.loss_head(gem)[:, None].float(), batch["index"].to(self.device))
+        self.train(was_training)
+        return collector.compute()[0][:, 0].cpu()
 
     def log_protocol(self, metrics: dict[str, float], step: int | None = None) -> None:
         """Log to the protocol's loggers at the protocol-level step."""
@@ -124,8 +192,13 @@ class ContinualLPRModule(L.LightningModule):
 
     def configure_optimizers(self):
         # A fresh optimizer and schedule per domain (a new Trainer per domain calls this again).
-        params = [p for p in self.parameters() if p.requires_grad]
-        opt = torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
+        head = set(id(p) for p in self.loss_head.parameters()) if self.loss_head is not None else set()
+        main = [p for p in self.parameters() if p.requires_grad and id(p) not in head]
+        groups = [{"params": main, "lr": self.lr}]
+        if head:
+            # The paper: the loss-aware layer learns at half the backbone's rate, on the same schedule.
+            groups.append({"params": list(self.loss_head.parameters()), "lr": self.lr * self.head_lr_scale})
+        opt = torch.optim.Adam(groups, lr=self.lr, weight_decay=self.weight_decay)
         sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=self.lr_milestones, gamma=self.lr_gamma)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
 

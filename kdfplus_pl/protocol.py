@@ -29,12 +29,16 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from kdfplus_pl.callbacks import BatchExpansion
+from kdfplus_pl.callbacks import BatchExpansion, MemoryUpdate
 from kdfplus_pl.config import domain_configs, validate_config
 from kdfplus_pl.data.datamodule import DomainDataModule
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.data.store import DomainStore
-from kdfplus_pl.methods.base import build_parts
+from kdfplus_pl.data.memory_data import MemoryDataset
+from kdfplus_pl.errors import ConfigError
+from kdfplus_pl.memory.buffer import MemoryBuffer
+from kdfplus_pl.memory.policies import equal_shares
+from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.metrics import mean_recall_at_1, forgetting, multi_session_recall
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, write_results_json
@@ -87,8 +91,7 @@ def evaluate_domain(module: ContinualLPRModule, store: DomainStore, batch_size: 
 
 def build_module(cfg: DictConfig) -> ContinualLPRModule:
     backbone = instantiate(cfg.backbone.model)
-    specs = cfg.method.get("parts")
-    parts = build_parts(OmegaConf.to_container(specs, resolve=True) if specs else [])
+    method = build_method(OmegaConf.to_container(cfg.method, resolve=True))
     return ContinualLPRModule(
         backbone,
         margin=cfg.loss.margin,
@@ -98,7 +101,7 @@ def build_module(cfg: DictConfig) -> ContinualLPRModule:
         lr_gamma=cfg.optim.lr_gamma,
         augment=cfg.data.augment,
         seed=cfg.seed,
-        parts=parts,
+        method=method,
         log_every_n_steps=cfg.log_every_n_steps,
     )
 
@@ -126,6 +129,23 @@ def _load_protocol_checkpoint(path: Path) -> dict[str, Any]:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
+def _check_memory_fits(cfg: DictConfig, stores: list[DomainStore]) -> None:
+    """A memory smaller than the protocol, or a domain smaller than its share, fails before training."""
+    mem = cfg.method.get("memory")
+    if not mem:
+        return
+    num_pairs, T = int(mem.num_pairs), len(stores)
+    if num_pairs < T:
+        raise ConfigError(f"method.memory.num_pairs={num_pairs} is smaller than the number of domains ({T}): "
+                          "every domain needs at least one pair. Paper: 256 pairs (512 clouds).")
+    for t, store in enumerate(stores[:-1]):  # the last domain's pairs are never replayed
+        share = max(equal_shares(num_pairs, t + 1)) if mem.policy == "equal_domain" else num_pairs // (t + 1)
+        anchors = int((store.positives.counts() > 0).sum())
+        if anchors < share:
+            raise ConfigError(f"domain '{store.name}' has {anchors} training clouds with a positive but its memory share "
+                              f"is {share} pairs. Fix: lower method.memory.num_pairs or use a larger domain.")
+
+
 def run(cfg: DictConfig) -> dict[str, Any]:
     """Run (or resume) the whole protocol; returns the summary written to results.json."""
     t_start = time.perf_counter()
@@ -146,6 +166,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         print(f"[kdfplus] preparing domain '{d['name']}'", flush=True)
         stores.append(prepare_domain(d, cfg.data))
 
+    _check_memory_fits(cfg, stores)
     # The initial weights come from the seed alone, whatever ran before in this process.
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = build_module(cfg)
@@ -153,10 +174,15 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     R1pct: list[list[float | None]] = [[None] * T for _ in range(T)]
     step_offset = 0
     batch_history: dict[str, list[int]] = {}
+    method = module.method
+    buffer = MemoryBuffer(method.num_pairs) if method.uses_memory else None
+    memory_update = MemoryUpdate(method, buffer, cfg.seed) if buffer is not None else None
     done = _progress(run_dir)["completed"]
     if done >= 0:
         state = _load_protocol_checkpoint(run_dir / "protocol" / f"step_{done}.pt")
         module.load_state_dict(state["module"])
+        if buffer is not None:
+            buffer.load_state_dict(state["memory"])
         for part, s in zip(module.parts, state["parts"]):
             part.load_state_dict(s)
         R, R1pct = state["recall_at_1"], state["recall_at_1pct"]
@@ -182,11 +208,15 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         L.seed_everything(cfg.seed * 100 + t, workers=True, verbose=False)
         module.domain_id = t
         module.step_offset = step_offset
+        if method.needs_teacher and t > 0:
+            module.snapshot_teacher()  # the previous step's (fused) model, frozen
         for part in module.parts:
             part.on_domain_start(module, t)
+        memory = MemoryDataset(stores, buffer) if buffer is not None and len(buffer) else None
         dm = DomainDataModule(
             stores[t], t, batch_start=cfg.batch.start, seed=cfg.seed,
             num_workers=cfg.data.num_workers, eval_batch_size=cfg.eval.batch_size,
+            memory=memory, replay=method.replay,
         )
         expansion = BatchExpansion(dm.sampler, start=cfg.batch.start, rate=cfg.batch.rate, limit=cfg.batch.limit, threshold=cfg.batch.threshold)
         ckpt_dir = run_dir / "domains" / f"{t}_{names[t]}"
@@ -203,6 +233,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         if trainer.interrupted:
             raise KeyboardInterrupt("training interrupted; rerun the same command to resume")
         step_offset += int(trainer.global_step)
+        # The boundary, in this order: fusion (a part's on_domain_end) → evaluate → memory update.
         for part in module.parts:
             part.on_domain_end(module, trainer, t)
 
@@ -219,10 +250,15 @@ def run(cfg: DictConfig) -> dict[str, Any]:
                 lg.save()
         print(f"[kdfplus] after step {t + 1}: " + ", ".join(f"{names[e]} R@1={R[t][e]:.1f}" for e in eval_domains)
               + f"  ({time.perf_counter() - t_dom:.0f} s)", flush=True)
+        if memory_update is not None:
+            memory_update.on_domain_end(trainer, module, dm, t)
+            print(f"[kdfplus] memory after step {t + 1}: " + ", ".join(f"{names[d]}={c}" for d, c in buffer.counts().items())
+                  + " pairs", flush=True)
 
         ckpt = {
             "step": t,
-            "module": module.state_dict(),
+            "module": module.student_state_dict(),
+            "memory": buffer.state_dict() if buffer is not None else None,
             "parts": [p.state_dict() for p in module.parts],
             "recall_at_1": R,
             "recall_at_1pct": R1pct,

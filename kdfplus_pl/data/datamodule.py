@@ -101,15 +101,28 @@ class DomainDataModule(L.LightningDataModule):
         seed: int = 0,
         num_workers: int = 0,
         eval_batch_size: int = 256,
+        memory=None,
+        replay: str = "none",
     ):
+        """``memory``: a :class:`~kdfplus_pl.data.memory_data.MemoryDataset` (or None); ``replay``: er | mix | none."""
         super().__init__()
+        from kdfplus_pl.data.memory_data import MixedPairDataset, concat_csr, memory_positives
+
         self.store = store
         self.domain_id = int(domain_id)
         self.num_workers = int(num_workers)
         self.eval_batch_size = int(eval_batch_size)
+        self.seed = int(seed)
+        self.memory = memory if memory is not None and len(memory) else None
+        self.replay = replay if self.memory is not None else "none"
         self.train_set = PairDataset(store, domain_id)
+        positives = store.positives
+        if self.replay == "mix":
+            # Memory slots join the index space; their positives stay within memory (InCloud).
+            self.train_set = MixedPairDataset(self.train_set, self.memory)
+            positives = concat_csr(store.positives, memory_positives(self.memory, self.memory.stores))
         # The batch size restarts at its start value for every domain (a new sampler per domain).
-        self.sampler = PairBatchSampler(store.positives, batch_start, seed=seed * 1000 + domain_id)
+        self.sampler = PairBatchSampler(positives, batch_start, seed=seed * 1000 + domain_id)
 
     def _batches_processed(self) -> int:
         trainer = self.trainer
@@ -117,8 +130,8 @@ class DomainDataModule(L.LightningDataModule):
             return 0
         return int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)
 
-    def train_dataloader(self) -> DataLoader:
-        return StatefulPairLoader(
+    def train_dataloader(self):
+        current = StatefulPairLoader(
             self.train_set,
             batch_sampler=self.sampler,
             collate_fn=_identity,
@@ -126,6 +139,25 @@ class DomainDataModule(L.LightningDataModule):
             persistent_workers=False,
             position_fn=self._batches_processed,
         )
+        if self.replay != "er":
+            return current
+        from lightning.pytorch.utilities import CombinedLoader
+
+        from kdfplus_pl.data.memory_data import MemoryBatchSampler
+
+        memory = DataLoader(
+            self.memory,
+            batch_sampler=MemoryBatchSampler(self.sampler, len(self.memory) // 2, seed=self.seed * 1000 + self.domain_id),
+            collate_fn=_identity,
+            num_workers=self.num_workers,
+        )
+        # One current and one memory batch per step; the current domain sets the epoch length.
+        return CombinedLoader({"cur": current, "mem": memory}, mode="min_size")
+
+    def selection_dataloader(self) -> DataLoader:
+        """The domain's training clouds in order, without augmentation (loss-aware memory selection)."""
+        return DataLoader(PairDataset(self.store, self.domain_id), batch_size=self.eval_batch_size, shuffle=False,
+                          collate_fn=_identity, num_workers=self.num_workers)
 
     def eval_dataloader(self) -> DataLoader:
         return DataLoader(

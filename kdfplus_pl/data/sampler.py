@@ -32,6 +32,7 @@ class PairBatchSampler(Sampler[list[int]]):
         self.epoch = 0
         self._cache: tuple[tuple[int, int], list[list[int]]] | None = None
         self._resume: dict[str, Any] | None = None
+        self._active: tuple[int, list[list[int]], int] | None = None
 
     def set_epoch(self, epoch: int) -> None:
         # Lightning calls this at every epoch start (it looks for set_epoch on the batch sampler).
@@ -69,9 +70,16 @@ class PairBatchSampler(Sampler[list[int]]):
             return r["batches"], r["position"]
         return self.batches_for(self.epoch, self.batch_size), 0
 
+    def plan(self) -> tuple[list[list[int]], int]:
+        """(batches, first position) of the epoch being iterated or about to be; read by the memory sampler."""
+        if self._active is not None and self._active[0] == self.epoch:
+            return self._active[1], self._active[2]
+        return self._pending()
+
     def __iter__(self) -> Iterator[list[int]]:
         batches, start = self._pending()
         self._resume = None
+        self._active = (self.epoch, batches, start)
         yield from batches[start:]
 
     def __len__(self) -> int:

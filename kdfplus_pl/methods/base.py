@@ -4,7 +4,7 @@ A continual-learning method is a composition of small parts (distillation,
 sampling, replay, memory policy, rehearsal, fusion). Each part implements a
 few hooks and keeps its own state; :class:`~kdfplus_pl.module.ContinualLPRModule`
 calls them and knows none of them by name. Parts are registered by name so a
-config selects them (``method.parts``).
+config selects them (see :mod:`kdfplus_pl.methods.compose`).
 
 Fine-tuning is the empty composition.
 """
@@ -15,7 +15,6 @@ from typing import Any, Callable
 
 import torch
 
-from kdfplus_pl.errors import ConfigError
 
 PARTS: dict[str, type["MethodPart"]] = {}
 
@@ -51,15 +50,3 @@ class MethodPart:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         pass
-
-
-def build_parts(specs: list[dict] | None) -> list[MethodPart]:
-    """Instantiate parts from ``[{name: ..., **kwargs}, ...]``; unknown names fail at composition."""
-    parts = []
-    for spec in specs or []:
-        spec = dict(spec)
-        name = spec.pop("name", None)
-        if name not in PARTS:
-            raise ConfigError(f"method part {name!r} is unknown. Available parts: {sorted(PARTS) or 'none yet'}.")
-        parts.append(PARTS[name](**spec))
-    return parts

@@ -1,0 +1,21 @@
+# KDF (Wang et al. 2025): ranking-aware distillation + knowledge fusion, random sampling,
+# memory mixed into the current data, InCloud's max-replacement memory (paper Table I).
+# KDF's equations are not public: distillation and fusion are reconstructions (docs/methods.md).
+name: kdf
+distill:
+  name: ranking
+  weight: 1.0           # λ (docs/methods.md)
+  top_k: 10
+  temperature: 0.05
+  candidates: memory    # memory | mixed (the teacher's top-k among the whole batch)
+sampling: random
+sampling_floor: 0.01
+replay: mix
+memory:
+  policy: max_replacement
+  num_pairs: 256        # pairs: the paper's memory of 512 clouds
+rehearsal: {enabled: false}
+fusion:
+  enabled: true
+  alpha: 0.5
+loss_head: null

@@ -1,0 +1,123 @@
+"""Memory samples as training data: the clouds of the buffer's pairs, read from their own stores.
+
+Slot 2i is pair i's anchor, slot 2i+1 its positive. A memory sample carries
+its own domain id and that domain's thresholds, and ``is_memory = True``, so
+:func:`~kdfplus_pl.data.datamodule.geometric_masks` gives it positives only
+among memory samples of its own domain (its partner at least) and makes every
+other domain a negative, as InCloud restricts memory tuples to memory.
+
+Two ways memory meets the current batch:
+
+- ``er`` (experience replay, KDF+): :class:`MemoryBatchSampler` yields one
+  memory mini-batch per current batch, with as many pairs (capped at the
+  memory size), drawn afresh for every batch (with replacement across
+  batches). It follows the current sampler's plan, so the current domain sets
+  the epoch length, the growing batch reaches both, and a mid-epoch resume
+  replays the same memory batches.
+- ``mix`` (InCloud, KDF): memory slots join the current domain's index space
+  and the pair sampler draws them at their natural frequency.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from kdfplus_pl.data.datamodule import PairDataset
+from kdfplus_pl.data.sampler import PairBatchSampler
+from kdfplus_pl.data.store import DomainStore
+from kdfplus_pl.data.tuples import Csr
+from kdfplus_pl.memory.buffer import MemoryBuffer
+
+
+class MemoryDataset(Dataset):
+    def __init__(self, stores: Sequence[DomainStore], buffer: MemoryBuffer):
+        self.stores = stores
+        self.domain, self.local = buffer.clouds()
+        self.views = {int(d): PairDataset(stores[int(d)], int(d), is_memory=True) for d in np.unique(self.domain)}
+
+    def __len__(self) -> int:
+        return len(self.domain)
+
+    def positions(self) -> np.ndarray:
+        out = np.zeros((len(self), 2))
+        for d, view in self.views.items():
+            sel = self.domain == d
+            out[sel] = view.store.positions[view.store.train_idx[self.local[sel]]]
+        return out
+
+    def __getitems__(self, slots: list[int]) -> dict[str, torch.Tensor]:
+        slots = np.asarray(slots, np.int64)
+        parts, order = [], []
+        for d, view in self.views.items():
+            sel = np.flatnonzero(self.domain[slots] == d)
+            if len(sel):
+                parts.append(view.__getitems__(self.local[slots[sel]].tolist()))
+                order.append(sel)
+        batch = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        inverse = np.argsort(np.concatenate(order))
+        batch = {k: v[torch.from_numpy(inverse)] for k, v in batch.items()}
+        batch["index"] = torch.from_numpy(slots)  # memory slot ids
+        return batch
+
+
+def memory_positives(dataset: MemoryDataset, stores: Sequence[DomainStore]) -> Csr:
+    """Positives of each memory slot among memory slots (same domain, within its train threshold)."""
+    pos = dataset.positions()
+    lists = []
+    for i in range(len(pos)):
+        d = dataset.domain[i]
+        th = stores[int(d)].thresholds.train_positive
+        near = (dataset.domain == d) & (np.linalg.norm(pos - pos[i], axis=1) <= th)
+        near[i] = False
+        lists.append(np.flatnonzero(near))
+    return Csr.from_lists(lists)
+
+
+class MemoryBatchSampler(Sampler[list[int]]):
+    """One memory batch per current batch, as many pairs (capped at the memory size)."""
+
+    def __init__(self, current: PairBatchSampler, num_pairs: int, seed: int):
+        self.current = current
+        self.num_pairs = int(num_pairs)
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        batches, start = self.current.plan()
+        return len(batches) - start
+
+    def __iter__(self) -> Iterator[list[int]]:
+        batches, start = self.current.plan()
+        epoch = self.current.epoch
+        for k in range(start, len(batches)):
+            n = min(len(batches[k]) // 2, self.num_pairs)
+            # Seeded by (seed, epoch, batch position): the same memory batch after a resume.
+            pairs = np.random.default_rng([self.seed, epoch, k]).choice(self.num_pairs, size=n, replace=False)
+            yield np.stack([2 * pairs, 2 * pairs + 1], 1).reshape(-1).tolist()
+
+
+class MixedPairDataset(Dataset):
+    """Current-domain training clouds followed by the memory slots, one index space (``mix`` replay)."""
+
+    def __init__(self, current: PairDataset, memory: MemoryDataset):
+        self.current, self.memory = current, memory
+        self.offset = len(current)
+
+    def __len__(self) -> int:
+        return self.offset + len(self.memory)
+
+    def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        idx = np.asarray(indices, np.int64)
+        cur, mem = idx[idx < self.offset], idx[idx >= self.offset] - self.offset
+        parts = [p for p in (self.current.__getitems__(cur.tolist()) if len(cur) else None,
+                             self.memory.__getitems__(mem.tolist()) if len(mem) else None) if p is not None]
+        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+
+def concat_csr(a: Csr, b: Csr) -> Csr:
+    """Rows of a, then rows of b with their ids shifted past a."""
+    ptr = np.concatenate([a.ptr, a.ptr[-1] + b.ptr[1:]])
+    return Csr(ptr=ptr, idx=np.concatenate([a.idx, b.idx + len(a)]))

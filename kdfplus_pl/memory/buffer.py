@@ -1,0 +1,62 @@
+"""The replay memory: (anchor, positive) pairs of training clouds from past domains.
+
+Counted in pairs as InCloud and MICL store it: 256 pairs = the paper's memory
+of 512 clouds. Entries are indices (domain id, train-local anchor, train-local
+positive), not tensors, so the buffer is small, checkpoints as three integer
+arrays, and is identical on every rank once broadcast. The clouds themselves
+are read from the domain stores when a memory batch is drawn.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+class MemoryBuffer:
+    def __init__(self, num_pairs: int = 256):
+        self.num_pairs = int(num_pairs)
+        self.domain = np.zeros(0, np.int64)
+        self.anchor = np.zeros(0, np.int64)
+        self.positive = np.zeros(0, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.domain)
+
+    @property
+    def domains(self) -> list[int]:
+        return sorted(int(d) for d in np.unique(self.domain))
+
+    def counts(self) -> dict[int, int]:
+        return {d: int((self.domain == d).sum()) for d in self.domains}
+
+    def entries(self, domain: int) -> np.ndarray:
+        """Slot indices of one domain's pairs."""
+        return np.flatnonzero(self.domain == domain)
+
+    def keep(self, slots: np.ndarray) -> None:
+        slots = np.sort(np.asarray(slots, np.int64))
+        self.domain, self.anchor, self.positive = self.domain[slots], self.anchor[slots], self.positive[slots]
+
+    def add(self, domain: int, anchors: np.ndarray, positives: np.ndarray) -> None:
+        anchors = np.asarray(anchors, np.int64)
+        self.domain = np.concatenate([self.domain, np.full(len(anchors), domain, np.int64)])
+        self.anchor = np.concatenate([self.anchor, anchors])
+        self.positive = np.concatenate([self.positive, np.asarray(positives, np.int64)])
+
+    def clouds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Memory clouds in slot order: (domain, train-local index) of 2 * len clouds, pair i at 2i, 2i+1."""
+        dom = np.repeat(self.domain, 2)
+        idx = np.stack([self.anchor, self.positive], 1).reshape(-1)
+        return dom, idx
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"num_pairs": self.num_pairs, "domain": self.domain.tolist(), "anchor": self.anchor.tolist(),
+                "positive": self.positive.tolist()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.num_pairs = int(state["num_pairs"])
+        self.domain = np.asarray(state["domain"], np.int64)
+        self.anchor = np.asarray(state["anchor"], np.int64)
+        self.positive = np.asarray(state["positive"], np.int64)

@@ -1,0 +1,75 @@
+"""Memory policies: who leaves the memory, and how many pairs a new domain brings.
+
+- ``equal_domain`` (MICL, KDF+): every stored domain holds an equal share of
+  the pairs, the remainder going to the earliest domains (256 | 128/128 |
+  86/85/85 | 64×4); pairs to remove are a seeded random choice within each
+  old domain, as the paper says.
+- ``max_replacement`` (InCloud's *intended* policy): a new domain brings
+  ``K // D`` pairs (D = domains stored after the update); once full, each new
+  pair replaces a random pair of the most represented old domain. (InCloud's
+  released code always evicted from the first domain; see docs/choices.md.)
+
+A policy only decides counts and evictions; which new pairs enter is the
+sampling strategy's job (:mod:`kdfplus_pl.memory.sampling`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kdfplus_pl.errors import ConfigError
+from kdfplus_pl.memory.buffer import MemoryBuffer
+
+
+def equal_shares(total: int, num_domains: int) -> list[int]:
+    """Shares of ``total`` pairs over domains in order; the remainder goes to the earliest."""
+    base, rem = divmod(int(total), int(num_domains))
+    return [base + (1 if i < rem else 0) for i in range(num_domains)]
+
+
+class EqualDomain:
+    name = "equal_domain"
+
+    def new_domain_quota(self, buffer: MemoryBuffer, domain: int) -> int:
+        domains = sorted(set(buffer.domains) | {domain})
+        return equal_shares(buffer.num_pairs, len(domains))[domains.index(domain)]
+
+    def make_room(self, buffer: MemoryBuffer, domain: int, rng: np.random.Generator) -> None:
+        domains = sorted(set(buffer.domains) | {domain})
+        shares = dict(zip(domains, equal_shares(buffer.num_pairs, len(domains))))
+        keep = []
+        for d in buffer.domains:
+            slots = buffer.entries(d)
+            if len(slots) > shares[d]:
+                slots = rng.choice(slots, size=shares[d], replace=False)
+            keep.append(slots)
+        buffer.keep(np.concatenate(keep) if keep else np.zeros(0, np.int64))
+
+    def insert(self, buffer: MemoryBuffer, domain: int, anchors, positives, rng: np.random.Generator) -> None:
+        self.make_room(buffer, domain, rng)
+        buffer.add(domain, anchors, positives)
+
+
+class MaxReplacement:
+    name = "max_replacement"
+
+    def new_domain_quota(self, buffer: MemoryBuffer, domain: int) -> int:
+        return buffer.num_pairs // len(set(buffer.domains) | {domain})
+
+    def insert(self, buffer: MemoryBuffer, domain: int, anchors, positives, rng: np.random.Generator) -> None:
+        for a, p in zip(np.asarray(anchors), np.asarray(positives)):
+            if len(buffer) >= buffer.num_pairs:
+                counts = {d: c for d, c in buffer.counts().items() if d != domain}
+                victim_domain = max(counts, key=lambda d: (counts[d], -d))  # most represented, earliest on ties
+                victim = rng.choice(buffer.entries(victim_domain))
+                buffer.keep(np.setdiff1d(np.arange(len(buffer)), [victim]))
+            buffer.add(domain, [a], [p])
+
+
+POLICIES = {"equal_domain": EqualDomain, "max_replacement": MaxReplacement}
+
+
+def make_policy(name: str):
+    if name not in POLICIES:
+        raise ConfigError(f"method.memory.policy={name!r} is unknown. Choose one of {sorted(POLICIES)}.")
+    return POLICIES[name]()

@@ -1,0 +1,105 @@
+"""A method = a composition of parts along the paper's Table I axes, read from ``conf/method/``.
+
+Axes: ``distill`` (L_KD), ``sampling`` (who enters memory), ``replay`` (how memory meets the
+batch), ``memory`` (policy and size, in pairs), ``rehearsal`` (L_Rehearsal), ``fusion``.
+Impossible combinations fail here, when the config is composed, not mid-training.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+# Importing the part modules registers them.
+from kdfplus_pl.methods import distill as _distill  # noqa: F401
+from kdfplus_pl.methods import fusion as _fusion  # noqa: F401
+from kdfplus_pl.methods import rehearsal as _rehearsal  # noqa: F401
+from kdfplus_pl.errors import ConfigError
+from kdfplus_pl.memory.policies import make_policy
+from kdfplus_pl.methods.base import PARTS, MethodPart
+
+REPLAY_MODES = ("none", "er", "mix")
+SAMPLINGS = ("random", "loss_aware")
+
+
+@dataclass
+class Method:
+    name: str
+    parts: list[MethodPart] = field(default_factory=list)
+    replay: str = "none"
+    memory_policy: Any = None
+    num_pairs: int = 0
+    sampling: str | None = None
+    sampling_floor: float = 0.01
+    loss_head: dict[str, Any] | None = None
+
+    @property
+    def uses_memory(self) -> bool:
+        return self.memory_policy is not None
+
+    @property
+    def needs_teacher(self) -> bool:
+        return any(p.needs_teacher for p in self.parts)
+
+    @property
+    def teacher_on_current(self) -> bool:
+        return any(getattr(p, "needs_teacher_on_current", False) for p in self.parts)
+
+
+def _part(name: str, kwargs: dict[str, Any], where: str) -> MethodPart:
+    if name not in PARTS:
+        raise ConfigError(f"{where}: {name!r} is unknown. Available: {sorted(PARTS)}.")
+    try:
+        return PARTS[name](**kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
+
+
+def build_method(cfg: dict[str, Any]) -> Method:
+    cfg = dict(cfg or {})
+    name = cfg.get("name") or "unnamed"
+    where = f"method '{name}'"
+    parts: list[MethodPart] = []
+    distill = dict(cfg.get("distill") or {})
+    dname = distill.pop("name", None)
+    if dname not in (None, "none"):
+        parts.append(_part(dname, distill, f"{where}.distill"))
+    reh = dict(cfg.get("rehearsal") or {})
+    if reh.pop("enabled", False):
+        parts.append(_part("rehearsal", reh, f"{where}.rehearsal"))
+    fus = dict(cfg.get("fusion") or {})
+    if fus.pop("enabled", False):
+        parts.append(_part("fusion", fus, f"{where}.fusion"))
+
+    replay = cfg.get("replay") or "none"
+    if replay not in REPLAY_MODES:
+        raise ConfigError(f"{where}: replay={replay!r} is unknown. Choose one of {list(REPLAY_MODES)}.")
+    mem = cfg.get("memory")
+    policy, num_pairs = None, 0
+    if mem:
+        policy = make_policy(mem.get("policy", "equal_domain"))
+        num_pairs = int(mem.get("num_pairs", 256))
+        if num_pairs < 1:
+            raise ConfigError(f"{where}: memory.num_pairs={num_pairs} must be >= 1 (paper: 256 pairs = 512 clouds).")
+    sampling = cfg.get("sampling")
+    if sampling is not None and sampling not in SAMPLINGS:
+        raise ConfigError(f"{where}: sampling={sampling!r} is unknown. Choose one of {list(SAMPLINGS)}.")
+
+    needs_memory = [p.part_name for p in parts if p.needs_memory]
+    if needs_memory and policy is None:
+        raise ConfigError(f"{where}: {needs_memory} work on memory samples but method.memory is not set.")
+    if policy is not None and replay == "none":
+        raise ConfigError(f"{where}: a memory is configured but replay=none, so it would never be used. "
+                          "Set method.replay=er or mix, or method.memory=null.")
+    if replay != "none" and policy is None:
+        raise ConfigError(f"{where}: replay={replay} needs a memory (method.memory.policy, method.memory.num_pairs).")
+    if policy is not None and sampling is None:
+        raise ConfigError(f"{where}: a memory needs a sampling strategy (method.sampling=random or loss_aware).")
+    head = cfg.get("loss_head")
+    if sampling == "loss_aware" and not head:
+        raise ConfigError(f"{where}: sampling=loss_aware needs the loss-prediction head (method.loss_head).")
+    floor = float(cfg.get("sampling_floor", 0.01))
+    if floor < 0:
+        raise ConfigError(f"{where}: sampling_floor={floor} must be >= 0.")
+    return Method(name=name, parts=parts, replay=replay, memory_policy=policy, num_pairs=num_pairs,
+                  sampling=sampling, sampling_floor=floor, loss_head=dict(head) if head else None)

@@ -1,0 +1,50 @@
+"""Rehearsal enhancement (KDF+): memory samples should end a little better than they were.
+
+Per memory sample i: L_Reh,i = max(0, m − (L^old_i − L_i)), where L^old_i is the teacher's
+triplet loss of i on the triple the teacher mined in this memory batch and L_i the student's
+loss on that same (anchor, positive, negative) triple, so old and new compare one term.
+The term is averaged over the memory anchors that have a triple and weighted by ω (paper: 0.08).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from kdfplus_pl.errors import ConfigError
+from kdfplus_pl.losses import mine_batch_hard, pairwise_distances
+from kdfplus_pl.methods.base import MethodPart, register_part
+
+
+def rehearsal_hinge(student_losses: torch.Tensor, teacher_losses: torch.Tensor, margin: float) -> torch.Tensor:
+    """max(0, m − (L_old − L)) per triple."""
+    return torch.relu(margin - (teacher_losses.detach() - student_losses))
+
+
+@register_part("rehearsal")
+class Rehearsal(MethodPart):
+    needs_teacher = True
+    needs_memory = True
+
+    def __init__(self, weight: float = 0.08, margin: float = 0.1):
+        if weight < 0:
+            raise ConfigError(f"method.rehearsal.weight (ω)={weight} must be >= 0 (paper: 0.08).")
+        if margin < 0:
+            raise ConfigError(f"method.rehearsal.margin (m)={margin} must be >= 0.")
+        self.weight, self.margin = float(weight), float(margin)
+
+    def loss(self, module, batch, out):
+        mem = out["memory_index"]
+        teacher = out.get("teacher_memory")
+        if mem.numel() < 2 or teacher is None:
+            return {}
+        pos = out["pos_mask"][mem][:, mem]
+        neg = out["neg_mask"][mem][:, mem]
+        _, a, p, n = mine_batch_hard(pairwise_distances(teacher), pos, neg)
+        if a.numel() == 0:
+            return {}
+        crit = module.criterion
+        old = crit.triplet_losses(teacher, a, p, n)
+        new = crit.triplet_losses(out["embedding"][mem], a, p, n)
+        hinge = rehearsal_hinge(new, old, self.margin)
+        out["rehearsal_active"] = float((hinge > 0).float().mean())
+        return {"rehearsal": self.weight * hinge.mean()}
