@@ -1,0 +1,52 @@
+"""Every method preset composes and builds; the ablations differ from kdf_plus in exactly one axis."""
+
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from kdfplus_pl.cli import config_dir
+from kdfplus_pl.methods.compose import build_method
+
+METHODS = sorted(p.stem for p in (Path(config_dir()) / "method").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_method_preset_builds(compose_cfg, name):
+    cfg = compose_cfg(f"method={name}")
+    method = build_method(OmegaConf.to_container(cfg.method, resolve=True))
+    assert method.name == name
+
+
+@pytest.mark.parametrize(
+    "ablation,key",
+    [("kdf_plus_random_sampling", "sampling"), ("kdf_plus_no_rehearsal", "rehearsal"),
+     ("kdf_plus_mix", "replay"), ("kdf_plus_max_replacement", "memory")],
+)
+def test_ablation_changes_one_axis(compose_cfg, ablation, key):
+    full = OmegaConf.to_container(compose_cfg("method=kdf_plus").method)
+    abl = OmegaConf.to_container(compose_cfg(f"method={ablation}").method)
+    differing = {k for k in full if full[k] != abl[k]} - {"name"}
+    assert differing == {key}
+
+
+def test_paper_numbers_are_the_kdf_plus_defaults(compose_cfg):
+    cfg = compose_cfg("method=kdf_plus", tiny=False)
+    m = cfg.method
+    assert m.rehearsal.weight == 0.08 and m.memory.num_pairs == 256 and m.loss_head.lr_scale == 0.5
+    assert cfg.optim.lr == 1e-4 and cfg.optim.weight_decay == 1e-3 and list(cfg.optim.lr_milestones) == [30]
+    assert cfg.trainer.max_epochs == 60 and (cfg.batch.start, cfg.batch.rate, cfg.batch.limit) == (16, 1.4, 256)
+
+
+@pytest.mark.parametrize("exp,key", [("kdf_plus_ablation", "method"), ("kdf_plus_omega", "method.rehearsal.weight")])
+def test_table_experiments_are_multiruns(compose_cfg, exp, key):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose("train", overrides=[f"experiment={exp}"], return_hydra_config=True)
+    GlobalHydra.instance().clear()
+    assert cfg.hydra.mode.name == "MULTIRUN"
+    values = cfg.hydra.sweeper.params[key].split(",")
+    assert len(values) == 5
