@@ -8,7 +8,11 @@ BIN     = $(VENV)/bin
 # range (torch>=2.11,<2.15) is then already satisfied and pip never pulls a CUDA wheel.
 TORCH  ?= torch==2.13.0
 
-.PHONY: help setup demo test bench clean
+.PHONY: help setup demo test bench results clean
+
+RESULT_METHODS   ?= finetune kdf kdf_plus
+RESULT_SEEDS     ?= 0 1 2
+RESULT_ABLATIONS ?= kdf_plus_random_sampling kdf_plus_no_rehearsal kdf_plus_mix kdf_plus_max_replacement
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/'
@@ -21,15 +25,22 @@ $(BIN)/kdfplus-train: pyproject.toml
 
 setup: $(BIN)/kdfplus-train  ## create .venv with the package and its test tools
 
-demo: setup  ## run the main job: fine-tuning on the 4-step synthetic protocol (about 10 min on 2 cores)
-	WANDB_MODE=$${WANDB_MODE:-disabled} $(BIN)/kdfplus-train experiment=demo
+demo: setup  ## run the main job: KDF+ on the 4-step synthetic protocol (about 12 min on 2 cores)
+	WANDB_MODE=$${WANDB_MODE:-disabled} $(BIN)/kdfplus-train experiment=demo method=kdf_plus
 
 test: setup  ## run the test suite
 	WANDB_MODE=disabled $(BIN)/pytest --durations=15
 
 bench: setup  ## print training throughput and neighbour-search ratios
 	$(BIN)/python benchmarks/throughput.py
+	$(BIN)/python benchmarks/step_time.py
 	$(BIN)/python benchmarks/neighbour_search.py
+
+results: setup  ## the tables of docs/results.md: methods × seeds and the ablations (about 4 min a run)
+	set -e; for m in $(RESULT_METHODS); do for s in $(RESULT_SEEDS); do \
+	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results method=$$m seed=$$s; done; done
+	set -e; for m in $(RESULT_ABLATIONS); do WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results method=$$m seed=0; done
+	$(BIN)/kdfplus-report --collect docs/results outputs/results/*/results.json
 
 clean:  ## remove outputs and prepared data (not the venv)
 	rm -rf outputs data_cache

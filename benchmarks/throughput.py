@@ -14,9 +14,8 @@ Any Hydra override of `kdfplus-train` is accepted.
 from __future__ import annotations
 
 import sys
-import time
+from pathlib import Path
 
-import lightning as L
 import torch
 from hydra import compose, initialize_config_dir
 
@@ -26,28 +25,8 @@ from kdfplus_pl.data.datamodule import DomainDataModule
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.protocol import build_module
 
-
-class StepTimer(L.Callback):
-    def __init__(self, warmup: int = 2):
-        self.warmup = warmup
-        self.compute = 0.0
-        self.wait = 0.0
-        self.clouds = 0
-        self._end = None
-        self._start = None
-        self.steps = 0
-
-    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
-        self._start = time.perf_counter()
-        if self._end is not None and batch_idx >= self.warmup:
-            self.wait += self._start - self._end
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-        self._end = time.perf_counter()
-        if batch_idx >= self.warmup:
-            self.compute += self._end - self._start
-            self.clouds += len(batch["clouds"])
-            self.steps += 1
+sys.path.insert(0, str(Path(__file__).parent))
+from _timing import fit_timed  # noqa: E402
 
 
 def main(overrides: list[str]) -> None:
@@ -58,11 +37,7 @@ def main(overrides: list[str]) -> None:
     module = build_module(cfg)
     batch_size = int(cfg.batch.get("benchmark_size", 32))
     dm = DomainDataModule(store, 0, batch_start=batch_size, seed=cfg.seed)
-    timer = StepTimer()
-    trainer = L.Trainer(max_epochs=1, limit_train_batches=12, accelerator="cpu", logger=False,
-                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-                        callbacks=[timer])
-    trainer.fit(module, datamodule=dm)
+    timer = fit_timed(module, dm)
     total = timer.compute + timer.wait
     print(
         f"backbone={cfg.backbone.name} points={store.num_points} batch={batch_size} threads={torch.get_num_threads()}: "

@@ -265,7 +265,6 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             "step_offset": step_offset,
             "batch_history": batch_history,
             "untrained_recall_at_1": untrained,
-            "torch_rng": torch.get_rng_state(),
         }
         atomic_torch_save(ckpt, run_dir / "protocol" / f"step_{t}.pt")
         atomic_write_text(run_dir / "progress.json", json.dumps({"completed": t, "domains": names}))

@@ -191,7 +191,7 @@ def test_gradients_flow():
         assert p.grad is not None
         assert torch.isfinite(p.grad).all()
         assert p.grad.abs().sum() > 0
-    assert model.gem.p.grad is not None and torch.isfinite(model.gem.p.grad).all()
+    assert not model.gem.learnable  # the head's GeM view has a fixed exponent (docs/methods.md)
 
     # The STN trunk gets no gradient while fc3 is exactly zero (identity init);
     # after one step moves fc3 it must start learning too.
@@ -213,3 +213,10 @@ def test_parameter_count():
     small = sum(p.numel() for p in PointNetVLAD(**SMALL).parameters())
     assert abs(full - 19_779_146) <= 0.01 * 19_779_146
     assert abs(small - 2_842_346) <= 0.01 * 2_842_346
+
+
+def test_gem_fixed_integer_exponent_equals_pow():
+    x = torch.rand(3, 5, 40) * 2 - 0.5
+    fixed, learnable = GeM(p=3.0, learnable=False), GeM(p=3.0)
+    assert torch.allclose(fixed(x), learnable(x), atol=1e-6)
+    assert not any(True for _ in fixed.parameters()) and "p" in dict(fixed.named_buffers())

@@ -1,5 +1,5 @@
 _target_: lightning.Trainer
-max_epochs: 20
+max_epochs: 16
 accelerator: cpu
 devices: 1
 enable_progress_bar: true

@@ -116,7 +116,9 @@ class PointNetVLAD(nn.Module):
             gating=gating,
             add_batch_norm=True,
         )
-        self.gem = GeM()
+        # Only the loss-prediction head reads this view (NetVLAD makes the descriptor), so its
+        # exponent is fixed: the learnable-p backward (pow + log over B×C×P) cost ~10% of a KD step.
+        self.gem = GeM(learnable=False)
 
     def local_features(self, clouds: torch.Tensor) -> torch.Tensor:
         """PointNet trunk: ``(B, P, 3) -> (B, feature_dim, P)``."""

@@ -14,19 +14,34 @@ __all__ = ["GeM", "GatingContext", "NetVLADLoupe"]
 class GeM(nn.Module):
     """Generalized-mean pooling over the last axis: ``(B, C, N) -> (B, C)``.
 
-    ``p`` is learnable: p=1 is average pooling, p -> inf tends to max pooling.
+    ``p`` is learnable by default (MinkLoc3D): p=1 is average pooling, p -> inf tends to max
+    pooling. With ``learnable=False`` p is a fixed buffer, and an integer p is computed by
+    repeated products, which avoids the ``pow``/``log`` backward of a learnable exponent.
     """
 
-    def __init__(self, p: float = 3.0, eps: float = 1e-6) -> None:
+    def __init__(self, p: float = 3.0, eps: float = 1e-6, learnable: bool = True) -> None:
         super().__init__()
-        self.p = nn.Parameter(torch.ones(1) * p)
+        if learnable:
+            self.p = nn.Parameter(torch.ones(1) * p)
+        else:
+            self.register_buffer("p", torch.ones(1) * p)
+        self.learnable = learnable
         self.eps = eps
+
+    def _power(self, x: torch.Tensor) -> torch.Tensor:
+        p = float(self.p) if not self.learnable else None
+        if p is not None and p.is_integer() and 1 <= p <= 4:
+            out = x
+            for _ in range(int(p) - 1):
+                out = out * x
+            return out
+        return x.pow(self.p)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         if x.dim() != 3:
             raise ValueError(f"GeM expects (B, C, N) features, got shape {tuple(x.shape)}")
         # Clamp keeps the base positive so fractional powers (and d/dp via log) stay finite.
-        x = x.clamp(min=self.eps).pow(self.p)
+        x = self._power(x.clamp(min=self.eps))
         if mask is None:
             pooled = x.mean(dim=-1)
         else:
