@@ -93,3 +93,21 @@ class MemoryUpdate:
             self.method.memory_policy.insert(self.buffer, domain_id, anchors, partners, rng)
         if trainer is not None and trainer.world_size > 1:
             self.buffer.load_state_dict(trainer.strategy.broadcast(self.buffer.state_dict(), src=0))
+
+
+class FaultInjection(L.Callback):
+    """Test hook: SIGKILL this process at a chosen protocol-level step (``KDFPLUS_FAULT_KILL_AT_STEP``).
+
+    Fault-injection tests use it to kill a run (or a sweep worker) at a deterministic point and
+    check that the rerun resumes. It is only added when the variable is set.
+    """
+
+    def __init__(self, step: int):
+        self.step = int(step)
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        import os
+        import signal
+
+        if pl_module.step_offset + trainer.global_step >= self.step:
+            os.kill(os.getpid(), signal.SIGKILL)

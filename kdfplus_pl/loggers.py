@@ -52,3 +52,81 @@ class ResumableCSVLogger(CSVLogger):
             os.makedirs(self.root_dir, exist_ok=True)
             self._experiment = _AppendingWriter(self.log_dir, self._keep_until_step)
         return self._experiment
+
+
+# ---------------------------------------------------------------------------- wandb
+def _wandb_key_available() -> bool:
+    if os.environ.get("WANDB_API_KEY"):
+        return True
+    netrc = os.path.expanduser("~/.netrc")
+    try:
+        with open(netrc) as f:
+            return "api.wandb.ai" in f.read()
+    except OSError:
+        return False
+
+
+def make_wandb_logger(save_dir: str, project: str = "kdfplus-pl", group: str | None = None, name: str | None = None,
+                      tags: list[str] | None = None, entity: str | None = None, offline: bool | None = None):
+    """A WandbLogger that never hangs and continues its own run after a requeue.
+
+    Offline whenever ``WANDB_MODE`` says so or no API key is configured (sync later with
+    ``slurm/wandb_sync.sh``). The run id is kept in ``<run folder>/wandb_id.txt``: a requeued or
+    resumed protocol run logs into the same wandb run (``resume="allow"``).
+    """
+    import wandb
+    from lightning.pytorch.loggers import WandbLogger
+
+    mode = os.environ.get("WANDB_MODE", "")
+    if offline is None:
+        offline = mode in ("offline", "dryrun") or not _wandb_key_available()
+    id_file = os.path.join(save_dir, "wandb_id.txt")
+    if os.path.exists(id_file):
+        run_id = open(id_file).read().strip()
+    else:
+        run_id = wandb.util.generate_id()
+        os.makedirs(save_dir, exist_ok=True)
+        with open(id_file, "w") as f:
+            f.write(run_id)
+    return WandbLogger(
+        save_dir=save_dir, project=project, group=group, name=name or os.path.basename(os.path.normpath(save_dir)),
+        tags=list(tags or []), entity=entity, offline=offline, id=run_id, resume="allow",
+        # A bounded start: a cluster node without network must not wait forever.
+        settings=wandb.Settings(init_timeout=60, silent=True),
+    )
+
+
+def _is_wandb(logger) -> bool:
+    return type(logger).__name__ == "WandbLogger"
+
+
+def log_config(loggers, config: dict) -> None:
+    """The resolved config, at the start of the run."""
+    for lg in loggers:
+        lg.log_hyperparams(config)
+
+
+def log_recall_matrix(loggers, domains, R, heatmap_png=None, summary: dict | None = None) -> None:
+    """The recall matrix as a table (and its heatmap as an image) where the backend has them."""
+    for lg in loggers:
+        if not _is_wandb(lg):
+            continue
+        rows = [[f"after step {l + 1}: {domains[l]}", *[None if v is None else float(v) for v in row]] for l, row in enumerate(R)]
+        lg.log_table(key="recall_matrix", columns=["step", *domains], data=rows)
+        if heatmap_png is not None:
+            lg.log_image(key="recall_matrix_heatmap", images=[str(heatmap_png)])
+        if summary:
+            lg.experiment.summary.update({k: v for k, v in summary.items() if isinstance(v, (int, float))})
+
+
+def finish_loggers(loggers, status: str) -> None:
+    """Finalize every logger; a wandb run is finished with a failed state on failure."""
+    for lg in loggers:
+        try:
+            lg.finalize(status)
+        finally:
+            if _is_wandb(lg):
+                import wandb
+
+                if wandb.run is not None:
+                    wandb.finish(exit_code=0 if status == "success" else 1)

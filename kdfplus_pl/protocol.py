@@ -20,8 +20,9 @@ import json
 import logging
 import os
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import lightning as L
 import numpy as np
@@ -29,7 +30,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from kdfplus_pl.callbacks import BatchExpansion, MemoryUpdate
+from kdfplus_pl.callbacks import BatchExpansion, FaultInjection, MemoryUpdate
 from kdfplus_pl.config import domain_configs, validate_config
 from kdfplus_pl.data.datamodule import DomainDataModule
 from kdfplus_pl.data.prepare import prepare_domain
@@ -39,7 +40,8 @@ from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.memory.buffer import MemoryBuffer
 from kdfplus_pl.memory.policies import equal_shares
 from kdfplus_pl.methods.compose import build_method
-from kdfplus_pl.metrics import mean_recall_at_1, forgetting, multi_session_recall
+from kdfplus_pl.loggers import finish_loggers, log_config, log_recall_matrix
+from kdfplus_pl.metrics import multi_session_recall
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, write_results_json
 from kdfplus_pl.utils import atomic_torch_save, atomic_write_text
@@ -48,7 +50,7 @@ log = logging.getLogger("kdfplus_pl")
 
 # Keys that do not change a run's numbers; they are left out of the run-directory hash
 # so that, e.g., a rerun without `protocol.stop_after` resumes the same run.
-NON_RESULT_KEYS = ("output", "logger", "protocol.stop_after", "data.num_workers", "data.root", "trainer.enable_progress_bar", "eval.batch_size", "log_every_n_steps")
+NON_RESULT_KEYS = ("output", "logger", "sweep", "protocol.stop_after", "data.num_workers", "data.root", "trainer.enable_progress_bar", "eval.batch_size", "log_every_n_steps")
 
 
 def _drop(d: dict, dotted: str) -> None:
@@ -146,14 +148,61 @@ def _check_memory_fits(cfg: DictConfig, stores: list[DomainStore]) -> None:
                               f"is {share} pairs. Fix: lower method.memory.num_pairs or use a larger domain.")
 
 
-def run(cfg: DictConfig) -> dict[str, Any]:
-    """Run (or resume) the whole protocol; returns the summary written to results.json."""
+def _resume_checkpoint(ckpt_dir: Path) -> Path | None:
+    """The newest of ``last.ckpt`` and a SLURM preemption's ``hpc_ckpt_*.ckpt`` in a domain folder."""
+    found = [p for p in [ckpt_dir / "last.ckpt", *ckpt_dir.glob("hpc_ckpt_*.ckpt")] if p.exists()]
+    return max(found, key=lambda p: p.stat().st_mtime_ns) if found else None
+
+
+@dataclass
+class _State:
+    """Everything a protocol run carries from one domain to the next (and into its checkpoint)."""
+
+    names: list[str]
+    R: list[list[float | None]]
+    R1pct: list[list[float | None]]
+    done: int = -1
+    step_offset: int = 0
+    batch_history: dict[str, list[int]] = field(default_factory=dict)
+    untrained: list[float] | None = None
+
+    def checkpoint(self, module: ContinualLPRModule, buffer: MemoryBuffer | None) -> dict[str, Any]:
+        return {
+            "step": self.done,
+            "module": module.student_state_dict(),
+            "memory": buffer.state_dict() if buffer is not None else None,
+            "parts": [p.state_dict() for p in module.parts],
+            "recall_at_1": self.R,
+            "recall_at_1pct": self.R1pct,
+            "step_offset": self.step_offset,
+            "batch_history": self.batch_history,
+            "untrained_recall_at_1": self.untrained,
+        }
+
+    def restore(self, ckpt: dict[str, Any], module: ContinualLPRModule, buffer: MemoryBuffer | None) -> None:
+        module.load_state_dict(ckpt["module"])
+        if buffer is not None:
+            buffer.load_state_dict(ckpt["memory"])
+        for part, s in zip(module.parts, ckpt["parts"]):
+            part.load_state_dict(s)
+        self.done = int(ckpt["step"])
+        self.R, self.R1pct = ckpt["recall_at_1"], ckpt["recall_at_1pct"]
+        self.step_offset = int(ckpt["step_offset"])
+        self.batch_history = ckpt.get("batch_history", {})
+        self.untrained = ckpt.get("untrained_recall_at_1")
+
+
+def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> dict[str, Any]:
+    """Run (or resume) the whole protocol; returns the summary written to results.json.
+
+    ``on_step(t, R)`` is called after each domain's evaluation (a sweep reports intermediate values
+    there and may raise to prune the run).
+    """
     t_start = time.perf_counter()
     validate_config(cfg)
     domains = domain_configs(cfg)
     names = [d["name"] for d in domains]
     T = len(domains)
-    stop_after = cfg.protocol.get("stop_after") or T
     run_dir = resolve_run_dir(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     progress_bar = bool(cfg.trainer.get("enable_progress_bar", True))
@@ -165,139 +214,130 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     for d in domains:
         print(f"[kdfplus] preparing domain '{d['name']}'", flush=True)
         stores.append(prepare_domain(d, cfg.data))
-
     _check_memory_fits(cfg, stores)
+
     # The initial weights come from the seed alone, whatever ran before in this process.
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = build_module(cfg)
-    R: list[list[float | None]] = [[None] * T for _ in range(T)]
-    R1pct: list[list[float | None]] = [[None] * T for _ in range(T)]
-    step_offset = 0
-    batch_history: dict[str, list[int]] = {}
-    method = module.method
-    buffer = MemoryBuffer(method.num_pairs) if method.uses_memory else None
-    memory_update = MemoryUpdate(method, buffer, cfg.seed) if buffer is not None else None
-    done = _progress(run_dir)["completed"]
-    if done >= 0:
-        state = _load_protocol_checkpoint(run_dir / "protocol" / f"step_{done}.pt")
-        module.load_state_dict(state["module"])
-        if buffer is not None:
-            buffer.load_state_dict(state["memory"])
-        for part, s in zip(module.parts, state["parts"]):
-            part.load_state_dict(s)
-        R, R1pct = state["recall_at_1"], state["recall_at_1pct"]
-        step_offset = int(state["step_offset"])
-        batch_history = state.get("batch_history", {})
-        print(f"[kdfplus] resuming after step {done + 1}/{T} ({names[done]}) from {run_dir}", flush=True)
+    buffer = MemoryBuffer(module.method.num_pairs) if module.method.uses_memory else None
+    state = _State(names=names, R=[[None] * T for _ in range(T)], R1pct=[[None] * T for _ in range(T)])
+    completed = _progress(run_dir)["completed"]
+    if completed >= 0:
+        state.restore(_load_protocol_checkpoint(run_dir / "protocol" / f"step_{completed}.pt"), module, buffer)
+        print(f"[kdfplus] resuming after step {completed + 1}/{T} ({names[completed]}) from {run_dir}", flush=True)
+    elif cfg.eval.untrained:
+        # The initial network's scores: the floor that training must lift (docs/choices.md).
+        state.untrained = [float(evaluate_domain(module, st, cfg.eval.batch_size, progress_bar)["recall_at_1"]) for st in stores]
+        print("[kdfplus] untrained R@1: " + ", ".join(f"{n}={u:.1f}" for n, u in zip(names, state.untrained)), flush=True)
 
-    if done < 0:
-        untrained = None
-        if cfg.eval.untrained:
-            # The initial network's scores: the floor that training must lift (docs/choices.md).
-            untrained = [float(evaluate_domain(module, st, cfg.eval.batch_size, progress_bar)["recall_at_1"]) for st in stores]
-            print("[kdfplus] untrained R@1: " + ", ".join(f"{n}={u:.1f}" for n, u in zip(names, untrained)), flush=True)
-    else:
-        untrained = state.get("untrained_recall_at_1")
-
-    loggers = _make_loggers(cfg, run_dir, resume_step=step_offset if done >= 0 else None)
+    loggers = _make_loggers(cfg, run_dir, resume_step=state.step_offset if completed >= 0 else None)
     module.protocol_loggers = loggers
-    for t in range(done + 1, min(stop_after, T)):
-        t_dom = time.perf_counter()
-        print(f"[kdfplus] step {t + 1}/{T}: training on '{names[t]}'", flush=True)
-        # Seeding per domain makes a resumed run draw the same numbers as an uninterrupted one.
-        L.seed_everything(cfg.seed * 100 + t, workers=True, verbose=False)
-        module.domain_id = t
-        module.step_offset = step_offset
-        if method.needs_teacher and t > 0:
-            module.snapshot_teacher()  # the previous step's (fused) model, frozen
-        for part in module.parts:
-            part.on_domain_start(module, t)
-        memory = MemoryDataset(stores, buffer) if buffer is not None and len(buffer) else None
-        dm = DomainDataModule(
-            stores[t], t, batch_start=cfg.batch.start, seed=cfg.seed,
-            num_workers=cfg.data.num_workers, eval_batch_size=cfg.eval.batch_size,
-            memory=memory, replay=method.replay,
-        )
-        expansion = BatchExpansion(dm.sampler, start=cfg.batch.start, rate=cfg.batch.rate, limit=cfg.batch.limit, threshold=cfg.batch.threshold)
-        ckpt_dir = run_dir / "domains" / f"{t}_{names[t]}"
-        checkpoint = L.pytorch.callbacks.ModelCheckpoint(
-            dirpath=ckpt_dir, save_last=True, save_top_k=0, every_n_epochs=1,
-            every_n_train_steps=cfg.checkpoint.every_n_train_steps,
-        )
-        trainer = instantiate(
-            cfg.trainer, callbacks=[expansion, checkpoint], logger=False,
-            default_root_dir=str(ckpt_dir), reload_dataloaders_every_n_epochs=1,
-        )
-        last = ckpt_dir / "last.ckpt"
-        trainer.fit(module, datamodule=dm, ckpt_path=str(last) if last.exists() and not trainer.fast_dev_run else None)
-        if trainer.interrupted:
-            raise KeyboardInterrupt("training interrupted; rerun the same command to resume")
-        step_offset += int(trainer.global_step)
-        # The boundary, in this order: fusion (a part's on_domain_end) → evaluate → memory update.
-        for part in module.parts:
-            part.on_domain_end(module, trainer, t)
-
-        eval_domains = range(T) if cfg.eval.all_domains else range(t + 1)
-        for e in eval_domains:
-            res = evaluate_domain(module, stores[e], cfg.eval.batch_size, progress_bar)
-            R[t][e] = float(res["recall_at_1"])
-            R1pct[t][e] = float(res["recall_at_1pct"])
-        batch_history[names[t]] = expansion.history
-        row = {f"recall_at_1/{names[e]}": R[t][e] for e in eval_domains}
-        if not trainer.fast_dev_run:
-            for lg in loggers:
-                lg.log_metrics({"step": float(t + 1), **row}, step=step_offset)
-                lg.save()
-        print(f"[kdfplus] after step {t + 1}: " + ", ".join(f"{names[e]} R@1={R[t][e]:.1f}" for e in eval_domains)
-              + f"  ({time.perf_counter() - t_dom:.0f} s)", flush=True)
-        if memory_update is not None:
-            memory_update.on_domain_end(trainer, module, dm, t)
-            print(f"[kdfplus] memory after step {t + 1}: " + ", ".join(f"{names[d]}={c}" for d, c in buffer.counts().items())
-                  + " pairs", flush=True)
-
-        ckpt = {
-            "step": t,
-            "module": module.student_state_dict(),
-            "memory": buffer.state_dict() if buffer is not None else None,
-            "parts": [p.state_dict() for p in module.parts],
-            "recall_at_1": R,
-            "recall_at_1pct": R1pct,
-            "step_offset": step_offset,
-            "batch_history": batch_history,
-            "untrained_recall_at_1": untrained,
-        }
-        atomic_torch_save(ckpt, run_dir / "protocol" / f"step_{t}.pt")
-        atomic_write_text(run_dir / "progress.json", json.dumps({"completed": t, "domains": names}))
-        done = t
-
-    for lg in loggers:
-        lg.finalize("success")
-    finished = done + 1
-    summary: dict[str, Any] = {"run_dir": str(run_dir), "completed_steps": finished, "domains": names}
-    if finished == T:
-        results = write_results_json(
-            run_dir / "results.json",
-            domains=names,
-            recall_at_1=R,
-            recall_at_1pct=R1pct,
-            method=cfg.method.name,
-            backbone=cfg.backbone.name,
-            seed=int(cfg.seed),
-            config=OmegaConf.to_container(cfg, resolve=True),
-            extra={"batch_size_history": batch_history, "run_dir": str(run_dir), "untrained_recall_at_1": untrained,
-                   "wall_time_s": time.perf_counter() - t_start},
-        )
-        summary.update(results)
-        plot_recall_heatmap(names, R, run_dir / "recall_matrix.png", title=f"{cfg.method.name} / {cfg.backbone.name}: Recall@1")
-        plot_curves(names, R, run_dir / "curves.png")
-        print(format_recall_table(names, R), flush=True)
-        print(f"[kdfplus] results: {run_dir / 'results.json'}  heatmap: {run_dir / 'recall_matrix.png'}", flush=True)
-    else:
-        print(f"[kdfplus] stopped after step {finished}/{T} (protocol.stop_after); rerun without it to continue.", flush=True)
-        sub = [row[:finished] for row in R[:finished]]
-        summary["recall_at_1"] = R
-        summary["mean_recall_at_1"] = mean_recall_at_1(sub)
-        summary["forgetting"] = forgetting(sub) if finished > 1 else float("nan")
-    summary["wall_time_s"] = time.perf_counter() - t_start
-    print(f"[kdfplus] wall time {summary['wall_time_s']:.0f} s", flush=True)
+    log_config(loggers, OmegaConf.to_container(cfg, resolve=True))
+    try:
+        for t in range(state.done + 1, min(cfg.protocol.get("stop_after") or T, T)):
+            _train_domain(cfg, t, state, stores, module, buffer, run_dir, progress_bar)
+            log_recall_matrix(loggers, names, state.R)
+            if on_step is not None:
+                on_step(t, state.R)
+        summary = _finish(cfg, state, run_dir, loggers, t_start)
+    except BaseException:
+        finish_loggers(loggers, "failed")
+        raise
+    finish_loggers(loggers, "success")
     return summary
+
+
+def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, progress_bar: bool) -> None:
+    """Domain t: fit, then the boundary (fusion → evaluate → memory update), then the checkpoint."""
+    names, T, method = state.names, len(state.names), module.method
+    t_dom = time.perf_counter()
+    print(f"[kdfplus] step {t + 1}/{T}: training on '{names[t]}'", flush=True)
+    # Seeding per domain makes a resumed run draw the same numbers as an uninterrupted one.
+    L.seed_everything(cfg.seed * 100 + t, workers=True, verbose=False)
+    module.domain_id = t
+    module.step_offset = state.step_offset
+    if method.needs_teacher and t > 0:
+        module.snapshot_teacher()  # the previous step's (fused) model, frozen
+    for part in module.parts:
+        part.on_domain_start(module, t)
+    memory = MemoryDataset(stores, buffer) if buffer is not None and len(buffer) else None
+    dm = DomainDataModule(
+        stores[t], t, batch_start=cfg.batch.start, seed=cfg.seed,
+        num_workers=cfg.data.num_workers, eval_batch_size=cfg.eval.batch_size,
+        memory=memory, replay=method.replay,
+    )
+    expansion = BatchExpansion(dm.sampler, start=cfg.batch.start, rate=cfg.batch.rate, limit=cfg.batch.limit,
+                               threshold=cfg.batch.threshold)
+    ckpt_dir = run_dir / "domains" / f"{t}_{names[t]}"
+    checkpoint = L.pytorch.callbacks.ModelCheckpoint(
+        dirpath=ckpt_dir, save_last=True, save_top_k=0, every_n_epochs=1,
+        every_n_train_steps=cfg.checkpoint.every_n_train_steps,
+    )
+    callbacks = [expansion, checkpoint]
+    if os.environ.get("KDFPLUS_FAULT_KILL_AT_STEP"):
+        callbacks.append(FaultInjection(int(os.environ["KDFPLUS_FAULT_KILL_AT_STEP"])))
+    trainer = instantiate(
+        cfg.trainer, callbacks=callbacks, logger=False,
+        default_root_dir=str(ckpt_dir), reload_dataloaders_every_n_epochs=1,
+    )
+    resume_from = None if trainer.fast_dev_run else _resume_checkpoint(ckpt_dir)
+    trainer.fit(module, datamodule=dm, ckpt_path=str(resume_from) if resume_from else None)
+    if trainer.interrupted:
+        raise KeyboardInterrupt("training interrupted; rerun the same command to resume")
+    state.step_offset += int(trainer.global_step)
+
+    # The boundary, in this order: fusion (a part's on_domain_end) → evaluate → memory update.
+    for part in module.parts:
+        part.on_domain_end(module, trainer, t)
+    eval_domains = range(T) if cfg.eval.all_domains else range(t + 1)
+    for e in eval_domains:
+        res = evaluate_domain(module, stores[e], cfg.eval.batch_size, progress_bar)
+        state.R[t][e] = float(res["recall_at_1"])
+        state.R1pct[t][e] = float(res["recall_at_1pct"])
+    state.batch_history[names[t]] = expansion.history
+    if not trainer.fast_dev_run:
+        row = {f"recall_at_1/{names[e]}": state.R[t][e] for e in eval_domains}
+        for lg in module.protocol_loggers:
+            lg.log_metrics({"step": float(t + 1), **row}, step=state.step_offset)
+            lg.save()
+    print(f"[kdfplus] after step {t + 1}: " + ", ".join(f"{names[e]} R@1={state.R[t][e]:.1f}" for e in eval_domains)
+          + f"  ({time.perf_counter() - t_dom:.0f} s)", flush=True)
+    if buffer is not None:
+        MemoryUpdate(method, buffer, cfg.seed).on_domain_end(trainer, module, dm, t)
+        print(f"[kdfplus] memory after step {t + 1}: " + ", ".join(f"{names[d]}={c}" for d, c in buffer.counts().items())
+              + " pairs", flush=True)
+
+    state.done = t
+    atomic_torch_save(state.checkpoint(module, buffer), run_dir / "protocol" / f"step_{t}.pt")
+    atomic_write_text(run_dir / "progress.json", json.dumps({"completed": t, "domains": names}))
+
+
+def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_start: float) -> dict[str, Any]:
+    """results.json over the completed steps, plots and the printed table."""
+    names, T = state.names, len(state.names)
+    k = state.done + 1
+    # A run stopped early (protocol.stop_after) reports the protocol of its first k domains.
+    R = [row[:k] for row in state.R[:k]]
+    results = write_results_json(
+        run_dir / "results.json",
+        domains=names[:k],
+        recall_at_1=R,
+        recall_at_1pct=[row[:k] for row in state.R1pct[:k]],
+        method=cfg.method.name,
+        backbone=cfg.backbone.name,
+        seed=int(cfg.seed),
+        config=OmegaConf.to_container(cfg, resolve=True),
+        extra={"batch_size_history": state.batch_history, "run_dir": str(run_dir),
+               "untrained_recall_at_1": state.untrained, "wall_time_s": time.perf_counter() - t_start,
+               "completed_steps": k, "protocol_domains": names},
+    )
+    heatmap = plot_recall_heatmap(names[:k], R, run_dir / "recall_matrix.png",
+                                  title=f"{cfg.method.name} / {cfg.backbone.name}: Recall@1")
+    plot_curves(names[:k], R, run_dir / "curves.png")
+    log_recall_matrix(loggers, names[:k], R, heatmap_png=heatmap, summary=results)
+    print(format_recall_table(names[:k], R), flush=True)
+    if k < T:
+        print(f"[kdfplus] stopped after step {k}/{T} (protocol.stop_after); rerun without it to continue.", flush=True)
+    print(f"[kdfplus] results: {run_dir / 'results.json'}  heatmap: {heatmap}", flush=True)
+    print(f"[kdfplus] wall time {results['wall_time_s']:.0f} s", flush=True)
+    return {"run_dir": str(run_dir), **results}

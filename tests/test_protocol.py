@@ -70,7 +70,10 @@ def test_resume_after_stop_gives_same_numbers(full_run, compose_cfg, tmp_path):
     summary, _ = full_run
     partial = run(compose_cfg(f"output.root={tmp_path}", "protocol.stop_after=2"))
     assert partial["completed_steps"] == 2
-    assert not list(tmp_path.glob("*/results.json"))
+    # A stopped run reports the protocol of its completed steps (what a cheap sweep proxy scores).
+    partial_results = _results(partial)
+    assert partial_results["domains"] == ["oxford_like", "dcc_like"] and len(partial_results["recall_at_1"]) == 2
+    assert partial_results["recall_at_1"] == [row[:2] for row in _results(summary)["recall_at_1"][:2]]
     resumed = run(compose_cfg(f"output.root={tmp_path}"))
     assert resumed["run_dir"] == partial["run_dir"]  # same deterministic folder
     assert _results(resumed)["recall_at_1"] == _results(summary)["recall_at_1"]

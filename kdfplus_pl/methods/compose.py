@@ -12,8 +12,11 @@ from typing import Any
 
 # Importing the part modules registers them.
 from kdfplus_pl.methods import distill as _distill  # noqa: F401
+from kdfplus_pl.methods import ewc as _ewc  # noqa: F401
 from kdfplus_pl.methods import fusion as _fusion  # noqa: F401
+from kdfplus_pl.methods import lwf as _lwf  # noqa: F401
 from kdfplus_pl.methods import rehearsal as _rehearsal  # noqa: F401
+from kdfplus_pl.methods import structure as _structure  # noqa: F401
 from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.memory.policies import make_policy
 from kdfplus_pl.methods.base import PARTS, MethodPart
