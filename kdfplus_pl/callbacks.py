@@ -96,18 +96,24 @@ class MemoryUpdate:
 
 
 class FaultInjection(L.Callback):
-    """Test hook: SIGKILL this process at a chosen protocol-level step (``KDFPLUS_FAULT_KILL_AT_STEP``).
+    """Test hook: send this process a signal at a chosen protocol-level step.
 
-    Fault-injection tests use it to kill a run (or a sweep worker) at a deterministic point and
-    check that the rerun resumes. It is only added when the variable is set.
+    ``KDFPLUS_FAULT_KILL_AT_STEP=<step>`` (and optionally ``KDFPLUS_FAULT_SIGNAL=USR1|TERM|KILL``,
+    default KILL). Fault-injection tests use it to kill or preempt a run (or a sweep worker) at a
+    deterministic point and check that the rerun resumes. Only added when the variable is set;
+    fires once.
     """
 
-    def __init__(self, step: int):
+    def __init__(self, step: int, signal_name: str = "KILL"):
+        import signal
+
         self.step = int(step)
+        self.signum = getattr(signal, f"SIG{signal_name.upper()}")
+        self.fired = False
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         import os
-        import signal
 
-        if pl_module.step_offset + trainer.global_step >= self.step:
-            os.kill(os.getpid(), signal.SIGKILL)
+        if not self.fired and pl_module.step_offset + trainer.global_step >= self.step:
+            self.fired = True
+            os.kill(os.getpid(), self.signum)

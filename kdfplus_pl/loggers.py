@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import os
+import secrets
 
 from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
@@ -84,7 +85,7 @@ def make_wandb_logger(save_dir: str, project: str = "kdfplus-pl", group: str | N
     if os.path.exists(id_file):
         run_id = open(id_file).read().strip()
     else:
-        run_id = wandb.util.generate_id()
+        run_id = secrets.token_hex(4)  # wandb ids: short lowercase alphanumerics
         os.makedirs(save_dir, exist_ok=True)
         with open(id_file, "w") as f:
             f.write(run_id)

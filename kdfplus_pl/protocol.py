@@ -148,6 +148,21 @@ def _check_memory_fits(cfg: DictConfig, stores: list[DomainStore]) -> None:
                               f"is {share} pairs. Fix: lower method.memory.num_pairs or use a larger domain.")
 
 
+def requeue_plugins() -> dict[str, Any]:
+    """Exactly one requeue owner per launch path.
+
+    sbatch (slurm/train.sbatch): Lightning's SLURMEnvironment (auto-detected, auto_requeue) saves an
+    hpc checkpoint on SIGUSR1 and runs ``scontrol requeue``. Hydra's submitit launcher requeues on its
+    own, so there (``KDFPLUS_REQUEUE_OWNER=submitit``, set by conf/hydra/launcher/slurm.yaml)
+    Lightning's auto-requeue is switched off.
+    """
+    if os.environ.get("KDFPLUS_REQUEUE_OWNER") == "submitit":
+        from lightning.pytorch.plugins.environments import SLURMEnvironment
+
+        return {"plugins": [SLURMEnvironment(auto_requeue=False)]}
+    return {}
+
+
 def _resume_checkpoint(ckpt_dir: Path) -> Path | None:
     """The newest of ``last.ckpt`` and a SLURM preemption's ``hpc_ckpt_*.ckpt`` in a domain folder."""
     found = [p for p in [ckpt_dir / "last.ckpt", *ckpt_dir.glob("hpc_ckpt_*.ckpt")] if p.exists()]
@@ -275,10 +290,11 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     )
     callbacks = [expansion, checkpoint]
     if os.environ.get("KDFPLUS_FAULT_KILL_AT_STEP"):
-        callbacks.append(FaultInjection(int(os.environ["KDFPLUS_FAULT_KILL_AT_STEP"])))
+        callbacks.append(FaultInjection(int(os.environ["KDFPLUS_FAULT_KILL_AT_STEP"]),
+                                        os.environ.get("KDFPLUS_FAULT_SIGNAL", "KILL")))
     trainer = instantiate(
         cfg.trainer, callbacks=callbacks, logger=False,
-        default_root_dir=str(ckpt_dir), reload_dataloaders_every_n_epochs=1,
+        default_root_dir=str(ckpt_dir), reload_dataloaders_every_n_epochs=1, **requeue_plugins(),
     )
     resume_from = None if trainer.fast_dev_run else _resume_checkpoint(ckpt_dir)
     trainer.fit(module, datamodule=dm, ckpt_path=str(resume_from) if resume_from else None)

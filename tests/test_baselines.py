@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from kdfplus_pl.data.datamodule import DomainDataModule
+from kdfplus_pl.data.datamodule import DomainDataModule, geometric_masks
 from kdfplus_pl.losses import BatchHardTripletLoss
 from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.methods.ewc import EWC, estimate_fisher, ewc_penalty
@@ -185,6 +185,7 @@ def test_ewc_penalty_zero_at_theta_star_and_hand_computed():
     expected = 3.0 * (0.5 * 0.1**2 + 2.0 * 0.3**2 + 0.0 * 5.0**2)
     term = part.loss(module, None, {})["ewc"]
     assert term.item() == pytest.approx(expected, rel=1e-5)
+    assert ewc_penalty(net, part.fisher, part.theta).item() == pytest.approx(expected / 3.0, rel=1e-5)  # λ outside
     term.backward()
     assert net.fc.bias.grad[0].item() == pytest.approx(3.0 * 2 * 2.0 * 0.3, rel=1e-5)  # pulls back to θ*
 
@@ -195,8 +196,6 @@ def test_fisher_is_the_size_weighted_mean_of_squared_batch_gradients():
     fisher = estimate_fisher(net, crit, batches)
     expected = {n: torch.zeros_like(p) for n, p in net.named_parameters()}
     for b in batches:
-        from kdfplus_pl.data.datamodule import geometric_masks
-
         loss = crit(net(b["clouds"])["embedding"], *geometric_masks(b)).loss
         for (n, _), g in zip(net.named_parameters(), torch.autograd.grad(loss, list(net.parameters()))):
             expected[n] += g.pow(2) * len(b["clouds"])

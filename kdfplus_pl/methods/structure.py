@@ -74,7 +74,8 @@ def structure_kd(new: torch.Tensor, old: torch.Tensor, margin: float = 2e-4, chu
         total = total + s
         count += int(n)
     # No non-zero entry: InCloud then takes the mean of all-zero terms, i.e. 0 (with a graph).
-    return (total / max(count, 1)).to(new.dtype)
+    # At least float32: a half-precision loss would round away the small hinged terms.
+    return (total / max(count, 1)).to(torch.promote_types(new.dtype, torch.float32))
 
 
 @register_part("structure")

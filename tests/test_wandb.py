@@ -1,0 +1,36 @@
+"""wandb in offline mode: one run per protocol run, the recall matrix as a table, the summary, the id kept."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from kdfplus_pl.protocol import run
+
+
+def test_offline_wandb_run_holds_the_recall_table_and_summary(compose_cfg, tiny_stores, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    cfg = compose_cfg(f"output.root={tmp_path}", "logger=wandb", "protocol.stop_after=2", "eval.untrained=false")
+    summary = run(cfg)
+    run_dir = Path(summary["run_dir"])
+    runs = list((run_dir / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1  # one wandb run for the whole protocol
+    run_id = (run_dir / "wandb_id.txt").read_text().strip()
+    assert runs[0].name.endswith(run_id)
+    files = runs[0] / "files"
+    # Offline, wandb keeps the summary and config in its binary run log (uploaded by `wandb sync`).
+    record = (runs[0] / f"run-{run_id}.wandb").read_bytes()
+    for key in (b"mean_recall_at_1", b"forgetting", b"rehearsal"):  # summary figures; the resolved config
+        assert key in record
+    tables = list((files / "media" / "table").glob("recall_matrix*.table.json"))
+    assert tables
+    final = [json.loads(t.read_text()) for t in tables]
+    final = [t for t in final if t["columns"] == ["step", "oxford_like", "dcc_like"]]
+    assert final and final[0]["data"][1][1:] == pytest.approx(summary["recall_at_1"][1])
+    assert list((files / "media" / "images").glob("recall_matrix_heatmap*.png"))
+    assert (run_dir / "logs" / "metrics.csv").exists()  # the CSV logger stays on
+
+    # A rerun (a requeued job) continues the same wandb run id.
+    run(compose_cfg(f"output.root={tmp_path}", "logger=wandb", "eval.untrained=false"))
+    assert (run_dir / "wandb_id.txt").read_text().strip() == run_id
