@@ -135,7 +135,10 @@ class ContinualLPRModule(L.LightningModule):
         is_mem = batch["is_memory"]
         cur_idx = torch.nonzero(~is_mem, as_tuple=False).squeeze(1)
         mem_idx = torch.nonzero(is_mem, as_tuple=False).squeeze(1)
-        # L_PR on current-domain samples only (the paper's rule; memory samples serve KD and rehearsal).
+        # L_PR on current-domain samples only (the paper's rule; memory samples serve KD and rehearsal),
+        # or on the whole mixed batch where a baseline did so (InCloud: method.pr_on=all).
+        if self.method.pr_on == "all":
+            cur_idx = torch.arange(len(clouds), device=clouds.device)
         pr = self.criterion(out["embedding"][cur_idx], pos_mask[cur_idx][:, cur_idx], neg_mask[cur_idx][:, cur_idx])
         out.update(triplet=pr, current_index=cur_idx, memory_index=mem_idx, pos_mask=pos_mask, neg_mask=neg_mask)
         terms: dict[str, torch.Tensor] = {"pr": pr.loss}

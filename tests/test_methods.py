@@ -225,3 +225,18 @@ def test_kdf_plus_resume_after_stop_gives_same_numbers_and_memory(compose_cfg, t
     assert resumed["recall_at_1"] == ref["recall_at_1"]
     mem = lambda s: torch.load(Path(s["run_dir"]) / "protocol" / "step_3.pt", weights_only=True)["memory"]
     assert mem(resumed) == mem(ref)
+
+
+def test_pr_on_all_includes_memory_samples_in_the_triplet_loss(compose_cfg, tiny_stores):
+    cfg = compose_cfg("method=incloud", *TINY_MEM)
+    L.seed_everything(0, verbose=False)
+    module = build_module(cfg)
+    assert module.method.pr_on == "all"
+    module.log = lambda *a, **k: None  # no trainer attached in this unit test
+    buf = _memory_for(tiny_stores, pairs=8)
+    dm = DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0, memory=MemoryDataset(tiny_stores, buf), replay="mix")
+    batch = next(b for b in dm.train_dataloader() if b["is_memory"].sum() >= 4)
+    full = module.training_step(batch, 0)["num_triplets"]
+    module.method.pr_on = "current"
+    cur = module.training_step(batch, 0)["num_triplets"]
+    assert full > cur  # memory anchors join the triplets under pr_on=all (InCloud's trainer)

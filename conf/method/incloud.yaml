@@ -10,6 +10,7 @@ distill:
   gamma: 10.0
   epochs: null              # null: trainer.max_epochs
   chunk_elements: 4194304   # memory bound of the chunked B³ computation (no effect on the value)
+pr_on: all                  # InCloud's trainer: the triplet loss over the whole mixed batch (memory too)
 sampling: random
 sampling_floor: 0.01
 replay: mix

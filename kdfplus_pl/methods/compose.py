@@ -35,6 +35,7 @@ class Method:
     sampling: str | None = None
     sampling_floor: float = 0.01
     loss_head: dict[str, Any] | None = None
+    pr_on: str = "current"  # which samples L_PR sees: current (the paper) or all (InCloud's trainer)
 
     @property
     def uses_memory(self) -> bool:
@@ -101,8 +102,11 @@ def build_method(cfg: dict[str, Any]) -> Method:
     head = cfg.get("loss_head")
     if sampling == "loss_aware" and not head:
         raise ConfigError(f"{where}: sampling=loss_aware needs the loss-prediction head (method.loss_head).")
+    pr_on = cfg.get("pr_on") or "current"
+    if pr_on not in ("current", "all"):
+        raise ConfigError(f"{where}: pr_on={pr_on!r}: choose 'current' (the paper) or 'all' (InCloud).")
     floor = float(cfg.get("sampling_floor", 0.01))
     if floor < 0:
         raise ConfigError(f"{where}: sampling_floor={floor} must be >= 0.")
     return Method(name=name, parts=parts, replay=replay, memory_policy=policy, num_pairs=num_pairs,
-                  sampling=sampling, sampling_floor=floor, loss_head=dict(head) if head else None)
+                  sampling=sampling, sampling_floor=floor, loss_head=dict(head) if head else None, pr_on=pr_on)
