@@ -117,3 +117,20 @@ class FaultInjection(L.Callback):
         if not self.fired and pl_module.step_offset + trainer.global_step >= self.step:
             self.fired = True
             os.kill(os.getpid(), self.signum)
+
+
+class CheckpointOnSigterm(L.Callback):
+    """SIGTERM (SLURM's kill at the time limit, a cluster's preemption) leaves a checkpoint.
+
+    Lightning stops at the next batch boundary with ``SIGTERMException``; before the process exits,
+    this writes ``hpc_ckpt_sigterm.ckpt`` in the domain's checkpoint folder, which the protocol
+    resumes from (the newest of it, ``last.ckpt`` and Lightning's SIGUSR1 ``hpc_ckpt_<n>.ckpt``).
+    """
+
+    def on_exception(self, trainer, pl_module, exception: BaseException) -> None:
+        from pathlib import Path
+
+        from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+        if isinstance(exception, SIGTERMException):
+            trainer.save_checkpoint(Path(trainer.default_root_dir) / "hpc_ckpt_sigterm.ckpt")

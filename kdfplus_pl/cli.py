@@ -43,11 +43,18 @@ def _guarded(fn):
         warnings.filterwarnings("ignore", message="Found .* module.* in eval mode")  # the frozen teacher, on purpose
         for name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda"):
             logging.getLogger(name).setLevel(logging.WARNING)
+        from lightning.pytorch.utilities.exceptions import SIGTERMException
+
         try:
             return fn(cfg)
         except KdfError as exc:
             print(f"\nkdfplus: error: {exc}", file=sys.stderr, flush=True)
             sys.exit(2)
+        except SIGTERMException:
+            # A checkpoint was written (CheckpointOnSigterm); exit like a terminated process.
+            print("\nkdfplus: terminated (SIGTERM); checkpoint written, rerun the same command to resume.",
+                  file=sys.stderr, flush=True)
+            sys.exit(143)
 
     return wrapper
 

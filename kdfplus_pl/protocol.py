@@ -30,7 +30,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from kdfplus_pl.callbacks import BatchExpansion, FaultInjection, MemoryUpdate
+from kdfplus_pl.callbacks import BatchExpansion, CheckpointOnSigterm, FaultInjection, MemoryUpdate
 from kdfplus_pl.config import domain_configs, validate_config
 from kdfplus_pl.data.datamodule import DomainDataModule
 from kdfplus_pl.data.prepare import prepare_domain
@@ -288,7 +288,7 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
         dirpath=ckpt_dir, save_last=True, save_top_k=0, every_n_epochs=1,
         every_n_train_steps=cfg.checkpoint.every_n_train_steps,
     )
-    callbacks = [expansion, checkpoint]
+    callbacks = [expansion, CheckpointOnSigterm(), checkpoint]
     if os.environ.get("KDFPLUS_FAULT_KILL_AT_STEP"):
         callbacks.append(FaultInjection(int(os.environ["KDFPLUS_FAULT_KILL_AT_STEP"]),
                                         os.environ.get("KDFPLUS_FAULT_SIGNAL", "KILL")))

@@ -88,13 +88,21 @@ def test_one_requeue_owner(monkeypatch):
     assert env.auto_requeue is False
 
 
-@pytest.mark.parametrize("signal_name", ["USR1"])
-def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(compose_cfg, tiny_stores, data_root, tmp_path, signal_name):
+COMMON = [*TINY, "trainer.limit_train_batches=4", "trainer.max_epochs=2", "protocol.stop_after=2",
+          "eval.untrained=false", "logger=none"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(compose_cfg, tiny_stores, data_root, tmp_path_factory):
     from kdfplus_pl.protocol import run
 
-    common = [*TINY, f"data.root={data_root}", "trainer.limit_train_batches=4", "trainer.max_epochs=2",
-              "protocol.stop_after=2", "eval.untrained=false", "logger=none"]
-    ref = run(compose_cfg(*common, f"output.root={tmp_path / 'ref'}"))
+    return run(compose_cfg(*COMMON, f"data.root={data_root}", f"output.root={tmp_path_factory.mktemp('ref')}"))
+
+
+@pytest.mark.parametrize("signal_name", ["USR1", "TERM"])
+def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(uninterrupted, data_root, tmp_path, signal_name):
+    common = [*COMMON, f"data.root={data_root}"]
+    ref = uninterrupted
 
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
@@ -108,11 +116,30 @@ def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(compo
     cmd = [str(Path(sys.executable).with_name("kdfplus-train")), *common, f"output.root={tmp_path / 'slurm'}"]
     first = subprocess.run(cmd, env={**env, "KDFPLUS_FAULT_KILL_AT_STEP": "6", "KDFPLUS_FAULT_SIGNAL": signal_name},
                            capture_output=True, text=True, timeout=300)
-    assert first.returncode == -9, first.stdout[-2000:] + first.stderr[-2000:]
-    assert (tmp_path / "scontrol.log").read_text().split() == ["requeue", "4242"]
+    if signal_name == "USR1":  # Lightning saves hpc_ckpt_<n> and requeues; the fake scontrol stops the job
+        assert first.returncode == -9, first.stdout[-2000:] + first.stderr[-2000:]
+        assert (tmp_path / "scontrol.log").read_text().split() == ["requeue", "4242"]
+    else:  # SIGTERM: a checkpoint at the next batch boundary, then exit 143
+        assert first.returncode == 143, first.stdout[-2000:] + first.stderr[-2000:]
+        assert "checkpoint written" in first.stderr
     hpc = list((tmp_path / "slurm" / "slurm-4242" / "domains").glob("*/hpc_ckpt_*.ckpt"))
     assert hpc, "no hpc checkpoint written on the preemption signal"
     second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
     res = json.loads((tmp_path / "slurm" / "slurm-4242" / "results.json").read_text())
     assert res["recall_at_1"] == ref["recall_at_1"]
+
+
+def test_submitit_launcher_config_composes():
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from kdfplus_pl.cli import config_dir
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose("train", overrides=["hydra/launcher=slurm"], return_hydra_config=True)
+    GlobalHydra.instance().clear()
+    launcher = cfg.hydra.launcher
+    assert "submitit" in launcher._target_ and launcher.max_num_timeout == 3
+    assert "export KDFPLUS_REQUEUE_OWNER=submitit" in list(launcher.setup)
