@@ -139,3 +139,26 @@ def test_ddp_rank_above_zero_follows_rank_zero_and_never_asks(tmp_path, monkeypa
     assert sweep.worker(spec, storage, root, [], n_trials=5) == 0
     assert calls == [(3, {"optim.lr": 0.15})]
     assert sweep.open_study(spec, storage).get_trials() == []
+
+
+def test_single_objective_trials_are_pruned_on_per_domain_values(tmp_path, monkeypatch):
+    import kdfplus_pl.protocol as protocol
+
+    path = _spec(tmp_path, {"optim.lr": "interval(0.1, 0.2)"}, [])
+    spec = sweep.load_spec(str(path))
+    spec["pruner"] = {"name": "median", "n_startup_trials": 2, "n_warmup_steps": 0}
+    study = sweep.open_study(spec, sweep.storage_for(spec, None, tmp_path / "s"))
+    for value in (80.0, 90.0):  # two finished trials with good per-domain values
+        t = study.ask(spec["space"])
+        t.report(value, step=0)
+        study.tell(t, value)
+
+    def fake_run(cfg, on_step=None):
+        on_step(0, [[10.0, None], [None, None]])  # a poor first domain
+        return {"mean_recall_at_1": 10.0}
+
+    monkeypatch.setattr(protocol, "run", fake_run)
+    monkeypatch.setattr(sweep, "_compose", lambda overrides: None)
+    trial = study.ask(spec["space"])
+    with pytest.raises(optuna.TrialPruned):
+        sweep.run_trial(spec, trial.params, trial.number, [], tmp_path, trial)
