@@ -162,3 +162,23 @@ def test_single_objective_trials_are_pruned_on_per_domain_values(tmp_path, monke
     trial = study.ask(spec["space"])
     with pytest.raises(optuna.TrialPruned):
         sweep.run_trial(spec, trial.params, trial.number, [], tmp_path, trial)
+
+
+def test_a_crashed_or_nan_trial_is_failed_and_the_worker_goes_on(tmp_path, monkeypatch):
+    path = _spec(tmp_path, {"optim.lr": "interval(0.1, 0.2)"}, [])
+    spec = sweep.load_spec(str(path))
+    storage = sweep.storage_for(spec, None, tmp_path / "s")
+    outcomes = iter([RuntimeError("boom"), float("nan"), 42.0])
+
+    def fake_trial(spec, params, number, overrides, root, trial=None):
+        o = next(outcomes)
+        if isinstance(o, Exception):
+            raise o
+        if o != o:
+            raise ValueError("objective is not finite")  # what run_trial raises for NaN
+        return [o]
+
+    monkeypatch.setattr(sweep, "run_trial", fake_trial)
+    assert sweep.worker(spec, storage, tmp_path / "s", [], n_trials=3) == 3
+    states = [t.state for t in sweep.open_study(spec, storage).get_trials()]
+    assert states == [TrialState.FAIL, TrialState.FAIL, TrialState.COMPLETE]

@@ -34,3 +34,28 @@ def test_offline_wandb_run_holds_the_recall_table_and_summary(compose_cfg, tiny_
     # A rerun (a requeued job) continues the same wandb run id.
     run(compose_cfg(f"output.root={tmp_path}", "logger=wandb", "eval.untrained=false"))
     assert (run_dir / "wandb_id.txt").read_text().strip() == run_id
+
+
+def test_a_failed_run_finishes_its_wandb_run_as_failed(compose_cfg, tiny_stores, tmp_path, monkeypatch):
+    import wandb
+
+    import kdfplus_pl.protocol as protocol
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    exit_codes = []
+    real_finish = wandb.finish
+    monkeypatch.setattr(wandb, "finish", lambda exit_code=None, **k: (exit_codes.append(exit_code), real_finish(exit_code=exit_code, **k)))
+
+    def broken(*a, **k):
+        raise RuntimeError("evaluation failed")
+
+    monkeypatch.setattr(protocol, "evaluate_domain", broken)
+    cfg = compose_cfg(f"output.root={tmp_path}", "logger=wandb", "protocol.stop_after=1", "eval.untrained=false",
+                      "+sweep.study=my_study")
+    with pytest.raises(RuntimeError, match="evaluation failed"):
+        run(cfg)
+    assert exit_codes == [1] and wandb.run is None  # finished, in a failed state
+    run_dir = next(tmp_path.glob("*/wandb_id.txt")).parent
+    record = next((run_dir / "wandb").glob("offline-run-*/run-*.wandb")).read_bytes()
+    assert b"my_study" in record  # grouped by the sweep study
