@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any, Callable
 
 import lightning as L
-import numpy as np
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf

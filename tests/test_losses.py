@@ -1,10 +1,9 @@
-import itertools
 
 import pytest
 import torch
 
 from kdfplus_pl.errors import ConfigError
-from kdfplus_pl.losses import BatchHardTripletLoss, mine_batch_hard
+from kdfplus_pl.losses import BatchHardTripletLoss
 
 
 def _random_case(seed, b=10, d=4):

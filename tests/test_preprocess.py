@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,7 +22,7 @@ from kdfplus_pl.data.preprocess import (
     voxel_keys,
 )
 from kdfplus_pl.data.scans import read_xyzr_bin
-from shared_data import SHARED, KITTI_DIR
+from shared_data import KITTI_DIR
 
 from kdfplus_pl.errors import ConfigError, DataError
 

@@ -1,6 +1,5 @@
 import json
 
-import pytest
 
 from kdfplus_pl.summarize import main, table, trim
 
