@@ -62,18 +62,26 @@ def _drop(d: dict, dotted: str) -> None:
             del d[head]
 
 
+def slurm_job() -> str | None:
+    """The SLURM job (or array task) id: unchanged when SLURM requeues the job."""
+    if os.environ.get("SLURM_ARRAY_JOB_ID"):
+        return f"{os.environ['SLURM_ARRAY_JOB_ID']}_{os.environ.get('SLURM_ARRAY_TASK_ID', '0')}"
+    return os.environ.get("SLURM_JOB_ID")
+
+
 def run_id(cfg: DictConfig) -> str:
-    """Deterministic run name: the SLURM job (array task) id, else method-backbone-seed-confighash."""
-    job = os.environ.get("SLURM_ARRAY_JOB_ID")
-    if job:
-        return f"slurm-{job}_{os.environ.get('SLURM_ARRAY_TASK_ID', '0')}"
-    if os.environ.get("SLURM_JOB_ID"):
-        return f"slurm-{os.environ['SLURM_JOB_ID']}"
+    """Deterministic run name: method-backbone-seed-confighash, prefixed by the SLURM job id on a cluster.
+
+    The job id makes a requeued job find its own folder; the config hash keeps two different runs
+    started inside one allocation (salloc, a job running several commands) apart.
+    """
     plain = OmegaConf.to_container(cfg, resolve=True)
     for key in NON_RESULT_KEYS:
         _drop(plain, key)
     digest = hashlib.sha256(json.dumps(plain, sort_keys=True, default=str).encode()).hexdigest()[:10]
-    return f"{cfg.method.name}-{cfg.backbone.name}-seed{cfg.seed}-{digest}"
+    name = f"{cfg.method.name}-{cfg.backbone.name}-seed{cfg.seed}-{digest}"
+    job = slurm_job()
+    return f"slurm-{job}-{name}" if job else name
 
 
 def resolve_run_dir(cfg: DictConfig) -> Path:

@@ -2,7 +2,7 @@
 # One protocol run, DDP over the allocated GPUs and nodes.
 #   sbatch slurm/train.sbatch method=kdf_plus seed=0          (any kdfplus-train overrides)
 # Requeue: Lightning owns it on this path (SIGUSR1 120 s before the limit → hpc checkpoint →
-# `scontrol requeue`); the requeued job keeps its job id, so its run folder outputs/slurm-<job id>
+# `scontrol requeue`); the requeued job keeps its job id, so its run folder outputs/slurm-<job id>-<run name>
 # holds its checkpoints and the protocol resumes there (mid-domain from the hpc checkpoint, between
 # domains from the protocol checkpoint).
 #SBATCH --job-name=kdfplus

@@ -74,10 +74,12 @@ def test_run_folder_rule(compose_cfg, monkeypatch, tmp_path):
     assert local == resolve_run_dir(compose_cfg(f"output.root={tmp_path}", "protocol.stop_after=2"))  # same run
     assert local != resolve_run_dir(compose_cfg(f"output.root={tmp_path}", "seed=1"))
     monkeypatch.setenv("SLURM_JOB_ID", "4242")
-    assert resolve_run_dir(cfg) == tmp_path / "slurm-4242"
+    assert resolve_run_dir(cfg) == tmp_path / f"slurm-4242-{local.name}"  # a requeued job finds it again
+    assert resolve_run_dir(compose_cfg(f"output.root={tmp_path}", "seed=1")).name.startswith("slurm-4242-")
+    assert resolve_run_dir(compose_cfg(f"output.root={tmp_path}", "seed=1")) != resolve_run_dir(cfg)  # same allocation
     monkeypatch.setenv("SLURM_ARRAY_JOB_ID", "900")
     monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "7")
-    assert resolve_run_dir(cfg) == tmp_path / "slurm-900_7"
+    assert resolve_run_dir(cfg) == tmp_path / f"slurm-900_7-{local.name}"
 
 
 def test_one_requeue_owner(monkeypatch):
@@ -122,11 +124,12 @@ def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(unint
     else:  # SIGTERM: a checkpoint at the next batch boundary, then exit 143
         assert first.returncode == 143, first.stdout[-2000:] + first.stderr[-2000:]
         assert "checkpoint written" in first.stderr
-    hpc = list((tmp_path / "slurm" / "slurm-4242" / "domains").glob("*/hpc_ckpt_*.ckpt"))
+    (run_dir,) = (tmp_path / "slurm").glob("slurm-4242-*")
+    hpc = list((run_dir / "domains").glob("*/hpc_ckpt_*.ckpt"))
     assert hpc, "no hpc checkpoint written on the preemption signal"
     second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
-    res = json.loads((tmp_path / "slurm" / "slurm-4242" / "results.json").read_text())
+    res = json.loads((run_dir / "results.json").read_text())
     assert res["recall_at_1"] == ref["recall_at_1"]
 
 
