@@ -232,18 +232,11 @@ def _save(fig, path: str | os.PathLike) -> Path:
     return path
 
 
-def plot_recall_heatmap(
-    domains: Sequence[str], R: Any, path: str | os.PathLike, title: str | None = None
-) -> Path:
-    """Heat map of the recall matrix, cells annotated, grey where not evaluated."""
+def _draw_heatmap(ax, domains: Sequence[str], M: np.ndarray, fontsize: int = 9):
+    """One recall matrix on an axis: cells annotated, grey where not evaluated; returns the image."""
     import matplotlib
 
-    M = _recall_matrix(R)
-    domains = _check_domains(domains, M)
     T = M.shape[0]
-    side = max(4.0, 1.1 * T + 2.0)
-    fig = _new_figure((side + 1.0, side))
-    ax = fig.add_subplot(1, 1, 1)
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="lightgrey")
     im = ax.imshow(np.ma.masked_invalid(M), cmap=cmap, vmin=0.0, vmax=100.0)
     for l in range(T):
@@ -252,14 +245,65 @@ def plot_recall_heatmap(
             if not math.isnan(v):
                 # dark cells (low recall in viridis) get white text
                 ax.text(t, l, f"{v:.1f}", ha="center", va="center",
-                        color="white" if v < 60 else "black", fontsize=9)
+                        color="white" if v < 60 else "black", fontsize=fontsize)
     ax.set_xticks(range(T), labels=domains, rotation=30, ha="right")
     ax.set_yticks(range(T), labels=[f"{k + 1}. {d}" for k, d in enumerate(domains)])
+    return im
+
+
+def plot_recall_heatmap(
+    domains: Sequence[str], R: Any, path: str | os.PathLike, title: str | None = None
+) -> Path:
+    """Heat map of the recall matrix, cells annotated, grey where not evaluated."""
+    M = _recall_matrix(R)
+    domains = _check_domains(domains, M)
+    side = max(4.0, 1.1 * M.shape[0] + 2.0)
+    fig = _new_figure((side + 1.0, side))
+    ax = fig.add_subplot(1, 1, 1)
+    im = _draw_heatmap(ax, domains, M)
     ax.set_xlabel("evaluated on")
     ax.set_ylabel("after training on")
     ax.set_title(title or "Recall@1 (%)")
     cbar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
     cbar.set_label("Recall@1 (%)")
+    return _save(fig, path)
+
+
+def plot_heatmap_grid(cells: dict[tuple[str, str], tuple[Sequence[str], Any]], path: str | os.PathLike) -> Path:
+    """The paper's Fig. 3 layout: one recall-matrix heat map per (method row, backbone column)."""
+    methods = sorted({m for m, _ in cells})
+    backbones = sorted({b for _, b in cells})
+    fig = _new_figure((4.2 * len(backbones) + 1.0, 3.8 * len(methods)))
+    im = None
+    for i, m in enumerate(methods):
+        for j, b in enumerate(backbones):
+            ax = fig.add_subplot(len(methods), len(backbones), i * len(backbones) + j + 1)
+            if (m, b) not in cells:
+                ax.axis("off")
+                continue
+            domains, R = cells[(m, b)]
+            im = _draw_heatmap(ax, domains, _recall_matrix(R), fontsize=7)
+            ax.set_title(f"{m} / {b}", fontsize=9)
+    if im is not None:
+        fig.colorbar(im, ax=fig.axes, fraction=0.02, pad=0.02).set_label("Recall@1 (%)")
+    return _save(fig, path)
+
+
+def plot_first_domain_curves(curves: dict[str, tuple[list[float], list[float | None]]], path: str | os.PathLike,
+                             domain: str = "the first domain") -> Path:
+    """The paper's Fig. 1: per method, R@1 on the first domain after each step (solid) and Forgetting (dashed)."""
+    fig = _new_figure((7.0, 4.5))
+    ax = fig.add_subplot(1, 1, 1)
+    for k, (method, (recall, forget)) in enumerate(sorted(curves.items())):
+        steps = np.arange(1, len(recall) + 1)
+        line = ax.plot(steps, recall, "-o", label=f"{method} R@1")[0]
+        f = [np.nan if v is None else v for v in forget]
+        ax.plot(steps, f, "--s", color=line.get_color(), label=f"{method} F")
+    ax.set_xlabel("after training step")
+    ax.set_ylabel("%")
+    ax.set_title(f"Recall@1 on {domain} (solid) and Forgetting (dashed)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="best")
     return _save(fig, path)
 
 

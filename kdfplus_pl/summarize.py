@@ -1,7 +1,11 @@
-"""kdfplus-report: tables from results.json files (mean ± std over seeds, one row per method).
+"""kdfplus-report: tables and figures from results.json files (mean ± std over seeds).
 
-    kdfplus-report outputs/results/*/results.json                 # print a markdown table
+    kdfplus-report outputs/results/*/results.json                 # print the markdown tables
     kdfplus-report --collect docs/results outputs/results/*/results.json   # also keep trimmed copies
+    kdfplus-report docs/results/*.json --csv table.csv --figures docs/figures   # CSV + Fig. 1 / Fig. 3 PNGs
+
+Tables: the per-run detail (one row per method and backbone) and the paper's Table II layout (methods ×
+backbones, mR@1 ↑ and F ↓, and an overall mean over backbones; best in bold).
 
 The trimmed copies (no resolved config, just what the tables need and the overrides that made the run)
 are what docs/results/ accumulates across sessions.
@@ -54,10 +58,78 @@ def table(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _groups(results):
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in results:
+        groups.setdefault((r["method"], r["backbone"]), []).append(r)
+    return groups
+
+
+def _mean(values):
+    values = [v for v in values if v is not None]
+    return statistics.mean(values) if values else None
+
+
+def paper_table(results: list[dict[str, Any]]) -> tuple[str, list[list[str]]]:
+    """Table II layout: rows methods; per backbone mR@1 and F (mean ± std), then the overall mean; best bold."""
+    groups = _groups(results)
+    methods = sorted({m for m, _ in groups})
+    backbones = sorted({b for _, b in groups})
+    cols = [(b, k) for b in backbones for k in ("mean_recall_at_1", "forgetting")]
+    means = {(m, b, k): _mean([r[k] for r in groups.get((m, b), [])]) for m in methods for b, k in cols}
+    overall = {(m, k): _mean([means[(m, b, k)] for b in backbones]) for m in methods for k in ("mean_recall_at_1", "forgetting")}
+    best = {}
+    for key in [*cols, *[("overall", k) for k in ("mean_recall_at_1", "forgetting")]]:
+        vals = {m: (overall[(m, key[1])] if key[0] == "overall" else means[(m, *key)]) for m in methods}
+        vals = {m: v for m, v in vals.items() if v is not None}
+        if vals:
+            best[key] = (max if key[1] == "mean_recall_at_1" else min)(vals, key=vals.get)
+    header = ["method", *[f"{b} {'mR@1 ↑' if k == 'mean_recall_at_1' else 'F ↓'}" for b, k in cols], "overall mR@1 ↑", "overall F ↓"]
+    rows = []
+    for m in methods:
+        row = [m]
+        for b, k in cols:
+            cell = _fmt([r[k] for r in groups.get((m, b), [])])
+            row.append(f"**{cell}**" if best.get((b, k)) == m and cell != "—" else cell)
+        for k in ("mean_recall_at_1", "forgetting"):
+            v = overall[(m, k)]
+            cell = "—" if v is None else f"{v:.2f}"
+            row.append(f"**{cell}**" if best.get(("overall", k)) == m and v is not None else cell)
+        rows.append(row)
+    md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(md), [header, *[[c.replace("**", "") for c in r] for r in rows]]
+
+
+def mean_matrix(rs: list[dict[str, Any]]) -> list[list[float | None]]:
+    T = len(rs[0]["domains"])
+    return [[_mean([r["recall_at_1"][l][t] for r in rs]) for t in range(T)] for l in range(T)]
+
+
+def figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
+    """Fig. 3 (heat-map grid, mean over seeds) and Fig. 1 (first-domain R@1 and Forgetting per step)."""
+    from kdfplus_pl.metrics import forgetting_curve
+    from kdfplus_pl.report import plot_first_domain_curves, plot_heatmap_grid
+
+    out.mkdir(parents=True, exist_ok=True)
+    groups = _groups(results)
+    cells = {key: (rs[0]["domains"], mean_matrix(rs)) for key, rs in groups.items()}
+    paths = [plot_heatmap_grid(cells, out / "recall_matrices.png")]
+    for backbone in sorted({b for _, b in groups}):
+        curves = {}
+        for (m, b), (domains, R) in cells.items():
+            if b == backbone:
+                curves[m] = ([row[0] for row in R], forgetting_curve(R))
+        first = next(d for (m, b), (d, _) in cells.items() if b == backbone)[0]
+        paths.append(plot_first_domain_curves(curves, out / f"first_domain_curves_{backbone}.png", domain=first))
+    return paths
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("files", nargs="+", help="results.json files")
     ap.add_argument("--collect", help="folder to keep trimmed copies in (named method-backbone-seedN.json)")
+    ap.add_argument("--csv", help="also write the Table II layout as CSV here")
+    ap.add_argument("--figures", help="folder for the heat-map grid and the first-domain curves (PNG)")
     args = ap.parse_args(argv)
     results = []
     for f in args.files:
@@ -69,6 +141,16 @@ def main(argv: list[str] | None = None) -> None:
         for r in results:
             (out / f"{r['method']}-{r['backbone']}-seed{r['seed']}.json").write_text(json.dumps(r, indent=1) + "\n")
     print(table(results))
+    md, rows = paper_table(results)
+    print("\n" + md)
+    if args.csv:
+        import csv
+
+        with open(args.csv, "w", newline="") as f:
+            csv.writer(f).writerows(rows)
+    if args.figures:
+        for p in figures(results, Path(args.figures)):
+            print(f"figure: {p}")
 
 
 if __name__ == "__main__":
