@@ -57,6 +57,9 @@ def mine_batch_hard(
     with torch.no_grad():
         pos_mask = pos_mask.bool()
         neg_mask = neg_mask.bool()
+        if dist.shape[0] == 0:  # e.g. a `mix` batch made only of memory samples: no current anchor
+            empty = torch.zeros(0, dtype=torch.long, device=dist.device)
+            return torch.zeros(0, dtype=torch.bool, device=dist.device), empty, empty, empty
         # Non-positives at -1 so argmax never picks them (distances are >= 0).
         hardest_pos = torch.where(pos_mask, dist, dist.new_full((), -1.0)).argmax(dim=1)
         hardest_neg = torch.where(neg_mask, dist, dist.new_full((), float("inf"))).argmin(dim=1)

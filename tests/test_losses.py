@@ -92,3 +92,11 @@ def test_mining_has_no_gradient_and_gradient_flows_to_loss():
 def test_negative_margin_is_a_config_error():
     with pytest.raises(ConfigError, match="margin"):
         BatchHardTripletLoss(margin=-0.1)
+
+
+def test_a_batch_without_anchors_gives_zero_loss_with_a_graph():
+    emb = torch.randn(0, 4, requires_grad=True)
+    empty = torch.zeros(0, 0, dtype=torch.bool)
+    res = BatchHardTripletLoss()(emb, empty, empty)
+    assert res.loss.item() == 0.0 and res.num_triplets == 0 and res.per_sample.shape == (0,)
+    res.loss.backward()  # a `mix` batch of memory samples only still backpropagates (its KD terms)
