@@ -55,6 +55,10 @@ class ContinualLPRModule(L.LightningModule):
         self.seed = int(seed)
         self.method = method or Method(name="finetune")
         self.parts = list(self.method.parts)
+        # Modules a part owns (a projector, learnable loss weights) are registered here, so they are trained by
+        # the same optimizer, saved in the state_dict and moved with the model (docs/baselines.md, CCL / MICL).
+        dim = int(getattr(backbone, "embedding_dim", 256))
+        self.part_modules = nn.ModuleList(nn.ModuleList(p.build_modules(dim)) for p in self.parts)
         head = self.method.loss_head
         self.loss_head = LossHead(backbone.gem_dim, hidden=int(head.get("hidden", 128))) if head else None
         self.head_lr_scale = float(head.get("lr_scale", 0.5)) if head else 1.0
@@ -155,7 +159,9 @@ class ContinualLPRModule(L.LightningModule):
                     out["teacher_memory"] = self.teacher(clouds[mem_idx])["embedding"]
         for part in self.parts:
             terms.update(part.loss(self, batch, out))
-        total = torch.stack(list(terms.values())).sum()
+        # A part may replace the plain sum by its own combination (MICL: uncertainty weighting); at most one.
+        combiners = [p for p in self.parts if p.combines_terms]
+        total = combiners[0].combine(terms) if combiners else torch.stack(list(terms.values())).sum()
         stats = {
             "loss/total": total.detach(),
             **{f"loss/{k}": v.detach() for k, v in terms.items()},
@@ -164,6 +170,7 @@ class ContinualLPRModule(L.LightningModule):
             "memory_samples": torch.tensor(float(mem_idx.numel())),
             "embedding_norm": out["embedding"].detach().norm(dim=1).mean(),
         }
+        stats.update(out.get("stats", {}))  # a part's own diagnostics (MICL's σ)
         if "rehearsal_active" in out:
             stats["rehearsal/active_fraction"] = torch.tensor(out["rehearsal_active"])
         self.log("loss", total.detach(), prog_bar=True, logger=False, batch_size=len(clouds))

@@ -104,7 +104,7 @@ class DomainDataModule(L.LightningDataModule):
         memory=None,
         replay: str = "none",
     ):
-        """``memory``: a :class:`~kdfplus_pl.data.memory_data.MemoryDataset` (or None); ``replay``: er | mix | none."""
+        """``memory``: a :class:`~kdfplus_pl.data.memory_data.MemoryDataset` (or None); ``replay``: er | mix | sample_er | pairs_er_mix | none."""
         super().__init__()
         from kdfplus_pl.data.memory_data import MixedPairDataset, concat_csr, memory_positives
 
@@ -139,15 +139,20 @@ class DomainDataModule(L.LightningDataModule):
             persistent_workers=False,
             position_fn=self._batches_processed,
         )
-        if self.replay != "er":
+        if self.replay not in ("er", "pairs_er_mix", "sample_er"):
             return current
         from lightning.pytorch.utilities import CombinedLoader
 
-        from kdfplus_pl.data.memory_data import MemoryBatchSampler
+        from kdfplus_pl.data.memory_data import MemoryBatchSampler, MemorySampleBatchSampler
 
+        seed = self.seed * 1000 + self.domain_id
+        if self.replay == "sample_er":  # CCL: individual memory clouds
+            mem_sampler = MemorySampleBatchSampler(self.sampler, len(self.memory), seed=seed)
+        else:  # er, and MICL's pairs_er_mix: a memory batch of pairs
+            mem_sampler = MemoryBatchSampler(self.sampler, len(self.memory) // 2, seed=seed)
         memory = DataLoader(
             self.memory,
-            batch_sampler=MemoryBatchSampler(self.sampler, len(self.memory) // 2, seed=self.seed * 1000 + self.domain_id),
+            batch_sampler=mem_sampler,
             collate_fn=_identity,
             num_workers=self.num_workers,
         )

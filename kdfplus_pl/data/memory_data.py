@@ -16,6 +16,11 @@ Two ways memory meets the current batch:
   replays the same memory batches.
 - ``mix`` (InCloud, KDF): memory slots join the current domain's index space
   and the pair sampler draws them at their natural frequency.
+- ``sample_er`` (CCL's "Sample ER"): :class:`MemorySampleBatchSampler`, like
+  ``er`` but the memory batch is as many *individual* clouds as the current
+  batch, drawn without regard to pairs.
+- ``pairs_er_mix`` (MICL): a separate memory batch of pairs, i.e. the ``er``
+  sampler; what differs (a triplet loss of its own) is the ``micl`` part's.
 """
 
 from __future__ import annotations
@@ -97,6 +102,23 @@ class MemoryBatchSampler(Sampler[list[int]]):
             # Seeded by (seed, epoch, batch position): the same memory batch after a resume.
             pairs = np.random.default_rng([self.seed, epoch, k]).choice(self.num_pairs, size=n, replace=False)
             yield np.stack([2 * pairs, 2 * pairs + 1], 1).reshape(-1).tolist()
+
+
+class MemorySampleBatchSampler(MemoryBatchSampler):
+    """One memory batch of individual clouds per current batch, as many clouds (capped at the memory size)."""
+
+    def __init__(self, current: PairBatchSampler, num_clouds: int, seed: int):  # only __len__ is inherited
+        self.current = current
+        self.num_clouds = int(num_clouds)
+        self.seed = int(seed)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        batches, start = self.current.plan()
+        epoch = self.current.epoch
+        for k in range(start, len(batches)):
+            n = min(len(batches[k]), self.num_clouds)
+            # CCL: random.sample(memory ids, 2n), distinct within the batch; seeded as MemoryBatchSampler.
+            yield np.random.default_rng([self.seed, epoch, k]).choice(self.num_clouds, size=n, replace=False).tolist()
 
 
 class MixedPairDataset(Dataset):

@@ -45,6 +45,17 @@ class MethodPart:
     def on_domain_end(self, module, trainer, domain_id: int) -> None:
         """After ``fit`` on a domain, before evaluation."""
 
+    def build_modules(self, embedding_dim: int) -> list:
+        """Trainable modules the part owns (a projector, loss weights): the module registers them, so they
+        are optimised, checkpointed and moved with the model."""
+        return []
+
+    #: True when :meth:`combine` replaces the plain sum of the loss terms (MICL's uncertainty weighting).
+    combines_terms = False
+
+    def combine(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        raise NotImplementedError
+
     def state_dict(self) -> dict[str, Any]:
         return {}
 

@@ -1,0 +1,24 @@
+# CCL (Cui et al., RA-L 2023): distribution-based distillation on the memory samples' projector outputs
+# (KL between the rows of the teacher's and the student's similarity softmax, T = 0.1, InCloud's sigmoid
+# relaxation), "Sample ER" (individual memory clouds, as many as the current batch), InCloud's memory
+# with random sampling. CCL's MoCo contrastive loss / feature bank is not built: L_PR stays the batch-hard
+# triplet. docs/baselines.md.
+name: ccl
+distill:
+  name: distribution
+  weight: 1.0               # λ (CCL config/default.yaml)
+  temperature: 0.1
+  adjust_weight: true       # InCloud's relaxation over the epochs
+  gamma: 10.0
+  epochs: null              # null: trainer.max_epochs
+  proj_dim: 128             # projector: Linear(D→D, no bias)–BN–ReLU–Linear(D→128)
+pr_on: current              # memory samples serve L_KD only
+sampling: random
+sampling_floor: 0.01
+replay: sample_er
+memory:
+  policy: max_replacement   # InCloud's Memory class (CCL reuses it)
+  num_pairs: 256
+rehearsal: {enabled: false}
+fusion: {enabled: false}
+loss_head: null
