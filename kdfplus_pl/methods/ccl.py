@@ -22,7 +22,7 @@ from torch import nn
 
 from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.methods.base import MethodPart, register_part
-from kdfplus_pl.methods.structure import relaxation_factor
+from kdfplus_pl.methods.structure import RelaxedWeight
 
 
 class Projector(nn.Module):
@@ -82,7 +82,7 @@ class ProjectorPart(MethodPart):
 
 
 @register_part("distribution")
-class DistributionDistillation(ProjectorPart):
+class DistributionDistillation(RelaxedWeight, ProjectorPart):
     needs_teacher = True
     needs_memory = True
 
@@ -98,15 +98,6 @@ class DistributionDistillation(ProjectorPart):
         self.weight, self.temperature, self.gamma = float(weight), float(temperature), float(gamma)
         self.adjust_weight = bool(adjust_weight)
         self.epochs = None if epochs is None else int(epochs)
-
-    def current_weight(self, module) -> float:
-        if not self.adjust_weight:
-            return self.weight
-        epochs = self.epochs or getattr(module.trainer, "max_epochs", None)
-        if epochs is None or epochs < 1:
-            raise ConfigError("method.distill (distribution): the relaxation needs the number of epochs; "
-                              "set trainer.max_epochs or method.distill.epochs, or adjust_weight=false.")
-        return self.weight * relaxation_factor(module.current_epoch, epochs, self.gamma)
 
     def loss(self, module, batch, out):
         mem = out["memory_index"]

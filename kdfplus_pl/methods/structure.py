@@ -34,6 +34,24 @@ def relaxation_factor(epoch: int, epochs: int, gamma: float = 10.0) -> float:
     return 1.0 / (1.0 + math.exp(gamma * (x - 0.5)))
 
 
+class RelaxedWeight:
+    """λ with InCloud's constraint relaxation over the epochs (shared by the structure and CCL parts)."""
+
+    weight: float
+    adjust_weight: bool
+    epochs: int | None
+    gamma: float
+
+    def current_weight(self, module) -> float:
+        if not self.adjust_weight:
+            return self.weight
+        epochs = self.epochs or getattr(module.trainer, "max_epochs", None)
+        if epochs is None or epochs < 1:
+            raise ConfigError(f"method.distill ({self.part_name}): the relaxation needs the number of epochs; "
+                              "set trainer.max_epochs or method.distill.epochs, or adjust_weight=false.")
+        return self.weight * relaxation_factor(module.current_epoch, epochs, self.gamma)
+
+
 def _angles(emb: torch.Tensor, start: int, end: int) -> torch.Tensor:
     """c[a, j, k] = ⟨u_ij, u_ik⟩ for anchors i = start + a (a chunk of the B×B×B tensor)."""
     diff = emb[None, :, :] - emb[start:end, None, :]  # (c, B, D): e_j − e_i
@@ -79,7 +97,7 @@ def structure_kd(new: torch.Tensor, old: torch.Tensor, margin: float = 2e-4, chu
 
 
 @register_part("structure")
-class StructureAwareDistillation(MethodPart):
+class StructureAwareDistillation(RelaxedWeight, MethodPart):
     needs_teacher = True
     needs_memory = False  # InCloud replays, but the loss itself is defined on any batch
     needs_teacher_on_current = True  # the triples span the whole mixed batch
@@ -98,15 +116,6 @@ class StructureAwareDistillation(MethodPart):
         self.adjust_weight = bool(adjust_weight)
         self.epochs = None if epochs is None else int(epochs)
         self.chunk_elements = int(chunk_elements)
-
-    def current_weight(self, module) -> float:
-        if not self.adjust_weight:
-            return self.weight
-        epochs = self.epochs or getattr(module.trainer, "max_epochs", None)
-        if epochs is None or epochs < 1:
-            raise ConfigError("method.distill (structure): the relaxation needs the number of epochs; "
-                              "set trainer.max_epochs or method.distill.epochs, or adjust_weight=false.")
-        return self.weight * relaxation_factor(module.current_epoch, epochs, self.gamma)
 
     def loss(self, module, batch, out):
         old = out.get("teacher_all")
