@@ -38,8 +38,9 @@ def test_paper_numbers_are_the_kdf_plus_defaults(compose_cfg):
     assert cfg.trainer.max_epochs == 60 and (cfg.batch.start, cfg.batch.rate, cfg.batch.limit) == (16, 1.4, 256)
 
 
-@pytest.mark.parametrize("exp,key", [("kdf_plus_ablation", "method"), ("kdf_plus_omega", "method.rehearsal.weight")])
-def test_table_experiments_are_multiruns(compose_cfg, exp, key):
+@pytest.mark.parametrize("exp,key,n", [("kdf_plus_ablation", "method", 5), ("kdf_plus_omega", "method.rehearsal.weight", 5),
+                                       ("table2", "method", 8), ("fig5", "method", 4)])
+def test_table_experiments_are_multiruns(compose_cfg, exp, key, n):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
@@ -49,4 +50,19 @@ def test_table_experiments_are_multiruns(compose_cfg, exp, key):
     GlobalHydra.instance().clear()
     assert cfg.hydra.mode.name == "MULTIRUN"
     values = cfg.hydra.sweeper.params[key].split(",")
-    assert len(values) == 5
+    assert len(values) == n
+    for method in values if key == "method" else []:
+        assert (Path(config_dir()) / "method" / f"{method}.yaml").exists()
+    if exp in ("table2", "fig5"):  # on the results preset
+        assert cfg.trainer.max_epochs == 6 and cfg.backbone.name == "pointnetvlad_small"
+
+
+def test_parallel_launcher_composes():
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose("train", overrides=["hydra/launcher=parallel"], return_hydra_config=True)
+    GlobalHydra.instance().clear()
+    assert "joblib" in cfg.hydra.launcher._target_.lower() and cfg.hydra.launcher.n_jobs == 2
