@@ -118,3 +118,9 @@ def test_loss_aware_selection_covers_places_and_traversals(tiny_stores):
     assert set(runs) == set(np.unique(store.runs[store.train_idx]))
     cells = {tuple(np.floor(store.positions[store.train_idx[a]] / 25.0).astype(int)) for a in anchors}
     assert len(cells) >= 10
+
+
+def test_equal_domain_as_coded_keeps_the_first_entries():
+    buf, _ = _fill(EqualDomain(removal="first"))
+    assert np.array_equal(np.sort(buf.anchor[buf.domain == 0]), np.arange(64))  # MICL's code truncates its lists
+    assert np.array_equal(np.sort(buf.anchor[buf.domain == 1]), np.arange(1000, 1064))

@@ -14,7 +14,8 @@ sampling: random
 sampling_floor: 0.01
 replay: pairs_er_mix
 memory:
-  policy: equal_domain      # MICL's balanced memory (seeded random removal; MICL's code keeps the first entries)
+  policy: equal_domain      # MICL's balanced memory: 256 | 128/128 | 86/85/85 | 64×4
+  removal: random           # the paper's seeded random removal; `first` = MICL's code (keeps the first entries)
   num_pairs: 256
 rehearsal: {enabled: false}
 fusion: {enabled: false}

@@ -28,7 +28,15 @@ def equal_shares(total: int, num_domains: int) -> list[int]:
 
 
 class EqualDomain:
+    """``removal="random"``: seeded random removal within a domain (the paper); ``"first"``: keep each
+    domain's first entries, as MICL's code truncates its lists (an as-coded option)."""
+
     name = "equal_domain"
+
+    def __init__(self, removal: str = "random"):
+        if removal not in ("random", "first"):
+            raise ConfigError(f"method.memory.removal={removal!r}: choose 'random' (the paper) or 'first' (MICL's code).")
+        self.removal = removal
 
     def new_domain_quota(self, buffer: MemoryBuffer, domain: int) -> int:
         domains = sorted(set(buffer.domains) | {domain})
@@ -41,7 +49,7 @@ class EqualDomain:
         for d in buffer.domains:
             slots = buffer.entries(d)
             if len(slots) > shares[d]:
-                slots = rng.choice(slots, size=shares[d], replace=False)
+                slots = slots[: shares[d]] if self.removal == "first" else rng.choice(slots, size=shares[d], replace=False)
             keep.append(slots)
         buffer.keep(np.concatenate(keep) if keep else np.zeros(0, np.int64))
 
@@ -69,7 +77,10 @@ class MaxReplacement:
 POLICIES = {"equal_domain": EqualDomain, "max_replacement": MaxReplacement}
 
 
-def make_policy(name: str):
+def make_policy(name: str, **options):
     if name not in POLICIES:
         raise ConfigError(f"method.memory.policy={name!r} is unknown. Choose one of {sorted(POLICIES)}.")
-    return POLICIES[name]()
+    try:
+        return POLICIES[name](**options)
+    except TypeError as exc:
+        raise ConfigError(f"method.memory: {exc}") from exc

@@ -84,7 +84,8 @@ def build_method(cfg: dict[str, Any]) -> Method:
     mem = cfg.get("memory")
     policy, num_pairs = None, 0
     if mem:
-        policy = make_policy(mem.get("policy", "equal_domain"))
+        options = {k: v for k, v in mem.items() if k not in ("policy", "num_pairs")}
+        policy = make_policy(mem.get("policy", "equal_domain"), **options)
         num_pairs = int(mem.get("num_pairs", 256))
         if num_pairs < 1:
             raise ConfigError(f"{where}: memory.num_pairs={num_pairs} must be >= 1 (paper: 256 pairs = 512 clouds).")
