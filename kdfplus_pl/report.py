@@ -284,6 +284,8 @@ def plot_heatmap_grid(cells: dict[tuple[str, str], tuple[Sequence[str], Any]], p
             domains, R = cells[(m, b)]
             im = _draw_heatmap(ax, domains, _recall_matrix(R), fontsize=7)
             ax.set_title(f"{m} / {b}", fontsize=9)
+    # Room for each panel's rotated domain labels above the next panel's title.
+    fig.subplots_adjust(hspace=0.75, wspace=0.6)
     if im is not None:
         fig.colorbar(im, ax=fig.axes, fraction=0.02, pad=0.02).set_label("Recall@1 (%)")
     return _save(fig, path)
@@ -299,9 +301,10 @@ def plot_first_domain_curves(curves: dict[str, tuple[list[float], list[float | N
         line = ax.plot(steps, recall, "-o", label=f"{method} R@1")[0]
         f = [np.nan if v is None else v for v in forget]
         ax.plot(steps, f, "--s", color=line.get_color(), label=f"{method} F")
+    ax.set_xticks(range(1, 1 + max(len(r) for r, _ in curves.values())))
     ax.set_xlabel("after training step")
     ax.set_ylabel("%")
-    ax.set_title(f"Recall@1 on {domain} (solid) and Forgetting (dashed)")
+    ax.set_title(f"Recall@1 on {domain} (solid) and its Forgetting (dashed)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2, loc="best")
     return _save(fig, path)

@@ -107,7 +107,6 @@ def mean_matrix(rs: list[dict[str, Any]]) -> list[list[float | None]]:
 
 def figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
     """Fig. 3 (heat-map grid, mean over seeds) and Fig. 1 (first-domain R@1 and Forgetting per step)."""
-    from kdfplus_pl.metrics import forgetting_curve
     from kdfplus_pl.report import plot_first_domain_curves, plot_heatmap_grid
 
     out.mkdir(parents=True, exist_ok=True)
@@ -118,7 +117,10 @@ def figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
         curves = {}
         for (m, b), (domains, R) in cells.items():
             if b == backbone:
-                curves[m] = ([row[0] for row in R], forgetting_curve(R))
+                first = [row[0] for row in R]
+                # Forgetting of the first domain after step l: its best score so far minus its current one.
+                forget = [None] + [max(v for v in first[: l + 1] if v is not None) - first[l] for l in range(1, len(first))]
+                curves[m] = (first, forget)
         first = next(d for (m, b), (d, _) in cells.items() if b == backbone)[0]
         paths.append(plot_first_domain_curves(curves, out / f"first_domain_curves_{backbone}.png", domain=first))
     return paths
