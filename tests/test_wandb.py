@@ -8,6 +8,19 @@ import pytest
 from kdfplus_pl.protocol import run
 
 
+def _record(run_dir: Path, keys: tuple[bytes, ...], timeout: float = 60.0) -> bytes:
+    """The offline run's binary record once it holds ``keys``: wandb's service process writes it
+    asynchronously, so right after ``finish`` it may still hold only its header."""
+    import time
+
+    deadline = time.time() + timeout
+    while True:
+        data = b"".join(p.read_bytes() for p in (run_dir / "wandb").glob("offline-run-*/run-*.wandb"))
+        if all(k in data for k in keys) or time.time() > deadline:
+            return data
+        time.sleep(0.5)
+
+
 def test_offline_wandb_run_holds_the_recall_table_and_summary(compose_cfg, tiny_stores, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
@@ -20,8 +33,9 @@ def test_offline_wandb_run_holds_the_recall_table_and_summary(compose_cfg, tiny_
     assert runs[0].name.endswith(run_id)
     files = runs[0] / "files"
     # Offline, wandb keeps the summary and config in its binary run log (uploaded by `wandb sync`).
-    record = (runs[0] / f"run-{run_id}.wandb").read_bytes()
-    for key in (b"mean_recall_at_1", b"forgetting", b"rehearsal"):  # summary figures; the resolved config
+    keys = (b"mean_recall_at_1", b"forgetting", b"rehearsal")  # summary figures; the resolved config
+    record = _record(run_dir, keys)
+    for key in keys:
         assert key in record
     tables = list((files / "media" / "table").glob("recall_matrix*.table.json"))
     assert tables
@@ -57,5 +71,4 @@ def test_a_failed_run_finishes_its_wandb_run_as_failed(compose_cfg, tiny_stores,
         run(cfg)
     assert exit_codes == [1] and wandb.run is None  # finished, in a failed state
     run_dir = next(tmp_path.glob("*/wandb_id.txt")).parent
-    record = next((run_dir / "wandb").glob("offline-run-*/run-*.wandb")).read_bytes()
-    assert b"my_study" in record  # grouped by the sweep study
+    assert b"my_study" in _record(run_dir, (b"my_study",))  # grouped by the sweep study
