@@ -25,8 +25,12 @@ $(BIN)/kdfplus-train: pyproject.toml
 
 setup: $(BIN)/kdfplus-train  ## create .venv with the package and its test tools
 
-demo: setup  ## run the main job: KDF+ on the 4-step synthetic protocol (about 12 min on 2 cores)
-	WANDB_MODE=$${WANDB_MODE:-disabled} $(BIN)/kdfplus-train experiment=demo method=kdf_plus
+# The main job: fine-tuning until the KDF+ issue lands (its 16-epoch demo measured ~17 min here);
+# `make demo METHOD=kdf_plus` runs KDF+ on the same settings.
+METHOD ?= finetune
+
+demo: setup  ## run the main job: the 4-step synthetic protocol (fine-tuning: about 8 min on 2 cores)
+	WANDB_MODE=$${WANDB_MODE:-disabled} $(BIN)/kdfplus-train experiment=demo method=$(METHOD)
 
 test: setup  ## run the test suite
 	WANDB_MODE=disabled $(BIN)/pytest --durations=15
