@@ -20,3 +20,13 @@ class DataError(KdfError):
 class ConfigError(KdfError):
     """A config value outside its allowed range. The message names the key,
     the value, the allowed range and the fix."""
+
+
+def build_registered(registry: dict, name, kwargs: dict, where: str):
+    """``registry[name](**kwargs)``, with a ConfigError naming ``where`` for an unknown name or bad keys."""
+    if name not in registry:
+        raise ConfigError(f"{where}: {name!r} is unknown. Choose one of {sorted(registry)}.")
+    try:
+        return registry[name](**kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"{where}: {exc}") from exc

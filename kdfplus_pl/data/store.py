@@ -27,7 +27,7 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -93,7 +93,6 @@ class DomainStore:
     non_negatives: Csr
     eval_idx: np.ndarray
     eval_query: np.ndarray
-    _eval_truth: dict = field(default_factory=dict, repr=False)
 
     @property
     def name(self) -> str:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kdfplus_pl.errors import ConfigError
+from kdfplus_pl.errors import ConfigError, build_registered
 from kdfplus_pl.memory.buffer import MemoryBuffer
 
 
@@ -78,9 +78,4 @@ POLICIES = {"equal_domain": EqualDomain, "max_replacement": MaxReplacement}
 
 
 def make_policy(name: str, **options):
-    if name not in POLICIES:
-        raise ConfigError(f"method.memory.policy={name!r} is unknown. Choose one of {sorted(POLICIES)}.")
-    try:
-        return POLICIES[name](**options)
-    except TypeError as exc:
-        raise ConfigError(f"method.memory: {exc}") from exc
+    return build_registered(POLICIES, name, options, "method.memory.policy")

@@ -19,7 +19,7 @@ from kdfplus_pl.methods import lwf as _lwf  # noqa: F401
 from kdfplus_pl.methods import micl as _micl  # noqa: F401
 from kdfplus_pl.methods import rehearsal as _rehearsal  # noqa: F401
 from kdfplus_pl.methods import structure as _structure  # noqa: F401
-from kdfplus_pl.errors import ConfigError
+from kdfplus_pl.errors import ConfigError, build_registered
 from kdfplus_pl.memory.policies import make_policy
 from kdfplus_pl.methods.base import PARTS, MethodPart
 
@@ -54,12 +54,7 @@ class Method:
 
 
 def _part(name: str, kwargs: dict[str, Any], where: str) -> MethodPart:
-    if name not in PARTS:
-        raise ConfigError(f"{where}: {name!r} is unknown. Available: {sorted(PARTS)}.")
-    try:
-        return PARTS[name](**kwargs)
-    except TypeError as exc:
-        raise ConfigError(f"{where}: {exc}") from exc
+    return build_registered(PARTS, name, kwargs, where)
 
 
 def build_method(cfg: dict[str, Any]) -> Method:
