@@ -40,6 +40,13 @@ def validate_config(cfg: DictConfig) -> None:
     _check(0 <= b.threshold <= 1, f"batch.threshold={b.threshold} must be within [0, 1] (InCloud: 0.7).")
     stop = cfg.protocol.get("stop_after")
     _check(stop is None or 1 <= stop <= T, f"protocol.stop_after={stop} must be between 1 and the number of domains ({T}), or null.")
+    mode = cfg.protocol.get("mode", "sequential")
+    _check(mode in ("sequential", "joint"), f"protocol.mode={mode!r} is unknown: use 'sequential' (the continual "
+           "protocol) or 'joint' (one model trained on every domain at once, the upper bound).")
+    if mode == "joint":
+        _check(cfg.method.name == "finetune", f"protocol.mode=joint trains one model on all domains at once, so it "
+               f"takes no continual-learning method: use method=finetune (got method={cfg.method.name}).")
+        _check(stop is None, "protocol.stop_after does not apply to protocol.mode=joint (one training stage).")
     _check(cfg.eval.batch_size >= 1, f"eval.batch_size={cfg.eval.batch_size} must be >= 1.")
     names = [d["name"] for d in domain_configs(cfg)]
     _check(len(set(names)) == len(names), f"protocol.domains has repeated names {names}; each domain needs its own name.")

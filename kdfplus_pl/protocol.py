@@ -255,8 +255,11 @@ def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> 
     loggers = _make_loggers(cfg, run_dir, resume_step=state.step_offset if completed >= 0 else None)
     module.protocol_loggers = loggers
     log_config(loggers, OmegaConf.to_container(cfg, resolve=True))
+    joint = cfg.protocol.get("mode", "sequential") == "joint"
     try:
-        for t in range(state.done + 1, min(cfg.protocol.get("stop_after") or T, T)):
+        # Joint training (the upper bound) is one stage on every domain's clouds at once.
+        last = 1 if joint else min(cfg.protocol.get("stop_after") or T, T)
+        for t in range(state.done + 1, last):
             _train_domain(cfg, t, state, stores, module, buffer, run_dir, progress_bar)
             log_recall_matrix(loggers, names, state.R)
             if on_step is not None:
@@ -273,7 +276,11 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     """Domain t: fit, then the boundary (fusion → evaluate → memory update), then the checkpoint."""
     names, T, method = state.names, len(state.names), module.method
     t_dom = time.perf_counter()
-    print(f"[kdfplus] step {t + 1}/{T}: training on '{names[t]}'", flush=True)
+    joint = cfg.protocol.get("mode", "sequential") == "joint"
+    if joint:
+        print(f"[kdfplus] joint training on all {T} domains at once: {', '.join(names)}", flush=True)
+    else:
+        print(f"[kdfplus] step {t + 1}/{T}: training on '{names[t]}'", flush=True)
     # Seeding per domain makes a resumed run draw the same numbers as an uninterrupted one.
     L.seed_everything(cfg.seed * 100 + t, workers=True, verbose=False)
     module.domain_id = t
@@ -286,7 +293,7 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     dm = DomainDataModule(
         stores[t], t, batch_start=cfg.batch.start, seed=cfg.seed,
         num_workers=cfg.data.num_workers, eval_batch_size=cfg.eval.batch_size,
-        memory=memory, replay=method.replay,
+        memory=memory, replay=method.replay, joint_stores=stores[1:] if joint else (),
     )
     expansion = BatchExpansion(dm.sampler, start=cfg.batch.start, rate=cfg.batch.rate, limit=cfg.batch.limit,
                                threshold=cfg.batch.threshold)
@@ -312,11 +319,17 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     # The boundary, in this order: fusion (a part's on_domain_end) → evaluate → memory update.
     for part in module.parts:
         part.on_domain_end(module, trainer, t)
-    eval_domains = range(T) if cfg.eval.all_domains else range(t + 1)
+    eval_domains = range(T) if cfg.eval.all_domains or joint else range(t + 1)
     for e in eval_domains:
         res = evaluate_domain(module, stores[e], cfg.eval.batch_size, progress_bar)
         state.R[t][e] = float(res["recall_at_1"])
         state.R1pct[t][e] = float(res["recall_at_1pct"])
+    if joint:
+        # The joint model stands for every step of the protocol: each row of R is its scores, so
+        # mR@1 (the last row's mean) is its mean Recall@1 and Forgetting is 0 by construction.
+        state.R = [list(state.R[0]) for _ in range(T)]
+        state.R1pct = [list(state.R1pct[0]) for _ in range(T)]
+        t = T - 1
     state.batch_history[names[t]] = expansion.history
     if not trainer.fast_dev_run:
         row = {f"recall_at_1/{names[e]}": state.R[t][e] for e in eval_domains}

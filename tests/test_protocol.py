@@ -106,3 +106,27 @@ def test_eval_command_scores_the_latest_model(full_run):
     scores = evaluate_run(cfg)
     last_row = _results(summary)["recall_at_1"][-1]
     assert [scores[d]["recall_at_1"] for d in summary["domains"]] == pytest.approx(last_row)
+
+
+def test_joint_mode_trains_once_on_every_domain(compose_cfg, tiny_stores, tmp_path):
+    """protocol.mode=joint: one training stage over all domains; every row of R is the joint model's scores."""
+    summary = run(compose_cfg(f"output.root={tmp_path}", "protocol.mode=joint", "eval.untrained=false"))
+    res = _results(summary)
+    R = res["recall_at_1"]
+    assert len(R) == 4 and all(r == R[0] for r in R) and None not in R[0]
+    assert res["forgetting"] == pytest.approx(0.0)
+    assert res["mean_recall_at_1"] == pytest.approx(sum(R[0]) / 4)
+    # One stage only: a single domain checkpoint folder.
+    from pathlib import Path
+
+    assert len(list((Path(summary["run_dir"]) / "domains").iterdir())) == 1
+
+
+def test_joint_mode_rejects_continual_methods(compose_cfg, tmp_path):
+    from kdfplus_pl.config import validate_config
+    from kdfplus_pl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="method=finetune"):
+        validate_config(compose_cfg(f"output.root={tmp_path}", "protocol.mode=joint", "method=kdf_plus"))
+    with pytest.raises(ConfigError, match="protocol.mode='sideways'"):
+        validate_config(compose_cfg(f"output.root={tmp_path}", "protocol.mode=sideways"))

@@ -79,3 +79,26 @@ def test_batch_expansion_schedule(positives):
 def test_bad_batch_settings(positives, kw, match):
     with pytest.raises(ConfigError, match=match):
         BatchExpansion(PairBatchSampler(positives, 16, 0), **kw)
+
+
+def test_joint_datamodule_spans_every_domain(tiny_stores):
+    """Joint training: one index space over all domains, each batch sample with its own domain id and positions."""
+    import numpy as np
+
+    from kdfplus_pl.data.datamodule import DomainDataModule, geometric_masks
+
+    dm = DomainDataModule(tiny_stores[0], 0, batch_start=8, seed=0, joint_stores=tiny_stores[1:])
+    sizes = [len(st.train_idx) for st in tiny_stores]
+    assert len(dm.train_set) == sum(sizes)
+    idx = [0, sizes[0], sizes[0] + sizes[1] + 3, sum(sizes) - 1]
+    batch = dm.train_set.__getitems__(idx)
+    assert batch["domain"].tolist() == [0, 1, 2, 3]
+    last = tiny_stores[3]
+    assert np.allclose(batch["positions"][3].numpy(), last.positions[last.train_idx[-1]])
+    assert np.allclose(batch["clouds"][1].numpy(), tiny_stores[1].clouds[tiny_stores[1].train_idx[0]])
+    # Every sampled batch holds positive pairs, and clouds of different domains are negatives.
+    b = next(iter(dm.train_dataloader()))
+    pos, neg = geometric_masks(b)
+    assert pos.any(dim=1).all()
+    cross = b["domain"][:, None] != b["domain"][None, :]
+    assert neg[cross].all() and not pos[cross].any()

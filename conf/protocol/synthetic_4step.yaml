@@ -7,4 +7,5 @@ defaults:
   - _self_
 
 name: synthetic_4step
+mode: sequential      # sequential: the continual protocol; joint: one model on all domains at once (upper bound)
 stop_after: null      # e.g. 2: train the first two domains only (cheap proxies, resume tests)

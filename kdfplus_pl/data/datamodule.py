@@ -11,7 +11,7 @@ domains are always negatives) without any per-pair Python work.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import lightning as L
 import numpy as np
@@ -87,6 +87,31 @@ class EvalDataset(Dataset):
         return {"clouds": torch.from_numpy(np.ascontiguousarray(self.store.clouds[rows])), "index": torch.from_numpy(local)}
 
 
+class ConcatPairDataset(Dataset):
+    """Several domains' training clouds in one index space (joint training)."""
+
+    def __init__(self, parts: Sequence[PairDataset]):
+        self.parts = list(parts)
+        self.offsets = np.cumsum([0] + [len(p) for p in self.parts])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        idx = np.asarray(indices, np.int64)
+        which = np.searchsorted(self.offsets, idx, side="right") - 1
+        batches, order = [], []
+        for k in np.unique(which):
+            sel = np.flatnonzero(which == k)
+            batches.append(self.parts[k].__getitems__((idx[sel] - self.offsets[k]).tolist()))
+            order.append(sel)
+        batch = {key: torch.cat([b[key] for b in batches]) for key in batches[0]}
+        inverse = torch.from_numpy(np.argsort(np.concatenate(order)))
+        batch = {key: v[inverse] for key, v in batch.items()}
+        batch["index"] = torch.from_numpy(idx)  # ids in the joint index space
+        return batch
+
+
 def _identity(batch: Any) -> Any:
     return batch
 
@@ -103,8 +128,13 @@ class DomainDataModule(L.LightningDataModule):
         eval_batch_size: int = 256,
         memory=None,
         replay: str = "none",
+        joint_stores: Sequence[DomainStore] = (),
     ):
-        """``memory``: a :class:`~kdfplus_pl.data.memory_data.MemoryDataset` (or None); ``replay``: er | mix | sample_er | pairs_er_mix | none."""
+        """``memory``: a :class:`~kdfplus_pl.data.memory_data.MemoryDataset` (or None); ``replay``: er | mix | sample_er | pairs_er_mix | none.
+
+        ``joint_stores``: joint training (the upper bound): these domains' training clouds join
+        ``store``'s in one index space, with domain ids ``domain_id + 1, ...``.
+        """
         super().__init__()
         from kdfplus_pl.data.memory_data import MixedPairDataset, concat_csr, memory_positives
 
@@ -117,6 +147,11 @@ class DomainDataModule(L.LightningDataModule):
         self.replay = replay if self.memory is not None else "none"
         self.train_set = PairDataset(store, domain_id)
         positives = store.positives
+        if joint_stores:
+            parts = [self.train_set] + [PairDataset(st, domain_id + 1 + k) for k, st in enumerate(joint_stores)]
+            self.train_set = ConcatPairDataset(parts)
+            for st in joint_stores:
+                positives = concat_csr(positives, st.positives)
         if self.replay == "mix":
             # Memory slots join the index space; their positives stay within memory (InCloud).
             self.train_set = MixedPairDataset(self.train_set, self.memory)

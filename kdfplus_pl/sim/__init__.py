@@ -1,0 +1,1 @@
+"""The LiDAR simulator behind the embedded benchmark: worlds, sensors, ray casting."""
