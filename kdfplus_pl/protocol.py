@@ -80,6 +80,8 @@ def run_id(cfg: DictConfig) -> str:
         _drop(plain, key)
     digest = hashlib.sha256(json.dumps(plain, sort_keys=True, default=str).encode()).hexdigest()[:10]
     name = f"{cfg.method.name}-{cfg.backbone.name}-seed{cfg.seed}-{digest}"
+    if cfg.protocol.get("mode", "sequential") == "joint":
+        name = f"joint-{name}"
     job = slurm_job()
     return f"slurm-{job}-{name}" if job else name
 

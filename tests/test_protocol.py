@@ -120,6 +120,7 @@ def test_joint_mode_trains_once_on_every_domain(compose_cfg, tiny_stores, tmp_pa
     from pathlib import Path
 
     assert len(list((Path(summary["run_dir"]) / "domains").iterdir())) == 1
+    assert Path(summary["run_dir"]).name.startswith("joint-finetune-")
 
 
 def test_joint_mode_rejects_continual_methods(compose_cfg, tmp_path):

@@ -43,7 +43,7 @@ def test_state_dict_resumes_mid_epoch(positives):
     fresh = PairBatchSampler(positives, 99, seed=0)
     fresh.load_state_dict(state)
     fresh.set_epoch(2)
-    assert len(fresh) == len(full) - 3
+    assert len(fresh) == len(full)  # the whole epoch: Lightning counts the restored batch index against it
     assert list(fresh) == full[3:]
     assert fresh.batch_size == 16 and list(fresh) == full  # the next pass is a normal epoch again
 

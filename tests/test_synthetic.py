@@ -72,7 +72,7 @@ def test_fingerprint_follows_what_determines_the_output():
     assert src.fingerprint() == SyntheticSource("urban_blocks", "sick", seed=5, **SMALL).fingerprint()
     assert src.fingerprint() != SyntheticSource("urban_blocks", "sick", seed=6, **SMALL).fingerprint()
     assert src.fingerprint() != SyntheticSource("urban_blocks", "ouster64", seed=5, **SMALL).fingerprint()
-    assert src.fingerprint() != SyntheticSource("urban_blocks", "sick", seed=5, **SMALL, scene_change=0.5).fingerprint()
+    assert src.fingerprint() != SyntheticSource("urban_blocks", "sick", seed=5, **SMALL, scene_change=0.8).fingerprint()
     assert src.describe()["generator_version"] == synthetic.GENERATOR_VERSION
 
 

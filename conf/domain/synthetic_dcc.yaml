@@ -6,4 +6,6 @@ source:
   sensor: ouster64
   preset: ${data.preset}
   seed: 202
+  scene_change: 1.0     # campus parking lots turn over, and MulRan's DCC sequences are months apart
+  heading_noise: 3.0
 thresholds: {train_positive: 10, train_negative: 20, test: 10}   # paper, MulRan

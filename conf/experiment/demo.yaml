@@ -11,6 +11,12 @@ data:
   preprocess:
     num_points: 512
 
+trainer:
+  max_epochs: 10
+
+batch:
+  limit: 64             # paper: 256; a domain here has ~770 training clouds, so 256 leaves 3 steps an epoch
+
 optim:
-  lr: 1.0e-3            # with 16 epochs instead of 60, the paper's 1e-4 barely moves (docs/choices.md)
-  lr_milestones: [8]    # the paper drops at half-time (30 of 60); here after 8 of 16
+  lr: 1.0e-3            # with 10 epochs instead of 60, the paper's 1e-4 barely moves (docs/choices.md)
+  lr_milestones: [6]    # the paper drops at half-time (30 of 60); here after 6 of 10

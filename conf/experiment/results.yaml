@@ -10,6 +10,9 @@ trainer:
   max_epochs: 6
   enable_progress_bar: false
 
+batch:
+  limit: 64             # as the demo: a domain has ~770 training clouds (docs/choices.md)
+
 data:
   preset: default
   preprocess:

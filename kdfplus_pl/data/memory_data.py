@@ -91,8 +91,7 @@ class MemoryBatchSampler(Sampler[list[int]]):
         self.seed = int(seed)
 
     def __len__(self) -> int:
-        batches, start = self.current.plan()
-        return len(batches) - start
+        return len(self.current)  # the whole epoch, as the current sampler (see PairBatchSampler.__len__)
 
     def __iter__(self) -> Iterator[list[int]]:
         batches, start = self.current.plan()

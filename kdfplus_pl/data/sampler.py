@@ -83,8 +83,10 @@ class PairBatchSampler(Sampler[list[int]]):
         yield from batches[start:]
 
     def __len__(self) -> int:
-        batches, start = self._pending()
-        return len(batches) - start
+        # The whole epoch, also when resuming inside it: Lightning counts the restored batch index
+        # against this length, so the remaining length would end a resumed epoch early.
+        batches, _ = self._pending()
+        return len(batches)
 
     def state_dict(self, position: int = 0) -> dict[str, Any]:
         return {

@@ -60,7 +60,7 @@ def draw(out: Path, preset: str = "default", scan: int = 40) -> Path:
         side.set_ylabel("z (m)")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=80)
     plt.close(fig)
     return out
 

@@ -228,29 +228,34 @@ def _poisson_s(rng, length, per100):
 def _urban_blocks(rng, route) -> World:
     w = World(route, road_half_width=6.0)
     L = route.length
-    crossings = np.cumsum(rng.uniform(70, 140, int(L / 70) + 1))
+    crossings = np.cumsum(rng.uniform(50, 120, int(L / 50) + 1))
     crossings = crossings[crossings < L]
     for side in (-1.0, 1.0):
-        s, lens = _rows(rng, L, (8, 25), (0.0, 2.0))
-        open_gap = rng.random(len(s)) < 0.15
+        s, lens = _rows(rng, L, (6, 28), (0.0, 2.0))
+        open_gap = rng.random(len(s)) < 0.25  # alleys, courtyards, car parks between buildings
         clear = np.abs(s[:, None] - crossings[None]).min(axis=1, initial=np.inf) > lens / 2 + 7  # cross streets
         s, lens = s[clear & ~open_gap], lens[clear & ~open_gap]
         n = len(s)
-        setback = rng.uniform(1.5, 5.0, n)
+        setback = rng.uniform(1.0, 7.0, n)
         depth = rng.uniform(10, 20, n)
-        height = rng.uniform(8, 22, n)
+        height = rng.uniform(6, 24, n)
         w.add_boxes(BUILDING, s, side, 6.0 + 2.0 + setback + depth / 2, lens, depth, height)
         tower = rng.random(n) < 0.3  # a taller set-back section on some buildings
         w.add_boxes(BUILDING, s[tower], side, 8.0 + setback[tower] + depth[tower] * 0.75, lens[tower] * 0.6,
                     depth[tower] * 0.5, height[tower] + rng.uniform(4, 12, tower.sum()))
+        porch = rng.random(n) < 0.35  # porches, shop fronts and bays in front of the facade
+        w.add_boxes(BUILDING, s[porch] + rng.uniform(-0.3, 0.3, porch.sum()) * lens[porch], side,
+                    8.0 + setback[porch] - 0.9, rng.uniform(2, 6, porch.sum()), 1.8, rng.uniform(2.5, 4, porch.sum()))
+        railings = _poisson_s(rng, L, 2.0)
+        w.add_boxes(WALL, railings, side, 7.6, rng.uniform(3, 12, len(railings)), 0.1, rng.uniform(0.8, 1.2, len(railings)))
         lamps = _every(rng, L, 25.0)
         w.add_poles(lamps, side, 6.6, 0.12, rng.uniform(6, 8, len(lamps)))
         signs = _poisson_s(rng, L, 3.0)
         w.add_poles(signs, side, 6.8, 0.05, rng.uniform(2.2, 3.0, len(signs)))
         cars = _poisson_s(rng, L, 6.0)
         w.add_boxes(CAR, cars, side, 6.0 - 1.1, rng.uniform(3.8, 4.9, len(cars)), 1.8, rng.uniform(1.4, 1.9, len(cars)))
-        trees = _poisson_s(rng, L, 1.5)
-        w.add_trees(rng, trees, side, 7.2, crown=(1.2, 2.5), trunk=(2.0, 3.5))
+        trees = _poisson_s(rng, L, 3.0)
+        w.add_trees(rng, trees, side, 7.2, crown=(1.2, 2.8), trunk=(2.0, 3.5))
         kiosks = _poisson_s(rng, L, 0.6)
         w.add_boxes(SMALL, kiosks, side, 7.5, 3.0, 1.5, 2.5)
     return w

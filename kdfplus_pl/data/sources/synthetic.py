@@ -31,6 +31,7 @@ import os
 import time
 from dataclasses import asdict
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 from typing import Any
 
@@ -53,8 +54,8 @@ GENERATOR_VERSION = 2
 #   reverse_every   every k-th traversal drives a stretch of the loop the other way
 #   reverse_fraction share of the loop that stretch covers
 #   ray_scale       rays per scan relative to the sensor's pattern (1 = >= 16k rays)
-_KNOBS = {"scene_change": 1.0, "lateral_offset": 1.0, "heading_noise": 5.0, "reverse_every": 4,
-          "reverse_fraction": 0.3, "ray_scale": 1.0}
+_KNOBS = {"scene_change": 0.5, "lateral_offset": 0.5, "heading_noise": 2.0, "reverse_every": 4,
+          "reverse_fraction": 0.2, "ray_scale": 1.0}
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {"traversals": 3, "scans_per_traversal": 36, "route_length": 300.0, "test_regions": 2,
              **_KNOBS, "reverse_every": 3, "ray_scale": 0.25},
@@ -177,16 +178,28 @@ class SyntheticSource:
         clouds = np.zeros((n_trav * n_scan, preprocess.num_points, 3), np.float32)
         bar = tqdm(total=n_trav * n_scan, desc=f"simulating {self.names['world']} ({self.names['sensor']})", leave=False)
         args = [(self, world, scenes[t], trajs[t], t, idx, preprocess) for t, idx in jobs]
-        if workers <= 1:
-            for a in args:
-                t, idx, out = _simulate_chunk(*a)
-                clouds[t * n_scan + np.asarray(idx)] = out
-                bar.update(len(idx))
-        else:
-            with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-                for t, idx, out in pool.map(_simulate_chunk, *zip(*args)):
-                    clouds[t * n_scan + np.asarray(idx)] = out
-                    bar.update(len(idx))
+        done: set[int] = set()
+
+        def store(k: int, result) -> None:
+            t, idx, out = result
+            clouds[t * n_scan + np.asarray(idx)] = out
+            done.add(k)
+            bar.update(len(idx))
+
+        if workers > 1:
+            try:
+                # spawn, not fork: the parent may hold torch's thread pools, which do not survive a fork.
+                with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+                    for k, result in enumerate(pool.map(_simulate_chunk, *zip(*args))):
+                        store(k, result)
+            except BrokenProcessPool:
+                # Typically a script that builds at import time without `if __name__ == "__main__":`,
+                # which every spawned worker re-runs. The output does not depend on the workers.
+                log.warning("synthetic source: worker processes failed; generating the remaining scans in this "
+                            "process (guard a script's top level with `if __name__ == \"__main__\":` to use workers)")
+        for k, a in enumerate(args):
+            if k not in done:
+                store(k, _simulate_chunk(*a))
         bar.close()
         positions = np.concatenate([tr["position"] for tr in trajs])
         centres, half = self.test_regions(world)
