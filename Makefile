@@ -25,7 +25,7 @@ $(BIN)/kdfplus-train: pyproject.toml
 
 setup: $(BIN)/kdfplus-train  ## create .venv with the package and its test tools
 
-# The main job: fine-tuning until the KDF+ issue lands (its 16-epoch demo measured ~17 min here);
+# The main job: fine-tuning until KDF+ fits the 15-minute demo (docs/results.md);
 # `make demo METHOD=kdf_plus` runs KDF+ on the same settings.
 METHOD ?= finetune
 

@@ -354,6 +354,8 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
     """results.json over the completed steps, plots and the printed table."""
     names, T = state.names, len(state.names)
     k = state.done + 1
+    # The joint upper bound is its own row in the tables ("Joint" in the paper's), not fine-tuning.
+    method = "joint" if cfg.protocol.get("mode", "sequential") == "joint" else cfg.method.name
     # A run stopped early (protocol.stop_after) reports the protocol of its first k domains.
     R = [row[:k] for row in state.R[:k]]
     results = write_results_json(
@@ -361,7 +363,7 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
         domains=names[:k],
         recall_at_1=R,
         recall_at_1pct=[row[:k] for row in state.R1pct[:k]],
-        method=cfg.method.name,
+        method=method,
         backbone=cfg.backbone.name,
         seed=int(cfg.seed),
         config=OmegaConf.to_container(cfg, resolve=True),
@@ -370,7 +372,7 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
                "completed_steps": k, "protocol_domains": names},
     )
     heatmap = plot_recall_heatmap(names[:k], R, run_dir / "recall_matrix.png",
-                                  title=f"{cfg.method.name} / {cfg.backbone.name}: Recall@1")
+                                  title=f"{method} / {cfg.backbone.name}: Recall@1")
     plot_curves(names[:k], R, run_dir / "curves.png")
     log_recall_matrix(loggers, names[:k], R, heatmap_png=heatmap, summary=results)
     print(format_recall_table(names[:k], R), flush=True)

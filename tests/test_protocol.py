@@ -121,6 +121,7 @@ def test_joint_mode_trains_once_on_every_domain(compose_cfg, tiny_stores, tmp_pa
 
     assert len(list((Path(summary["run_dir"]) / "domains").iterdir())) == 1
     assert Path(summary["run_dir"]).name.startswith("joint-finetune-")
+    assert res["method"] == "joint"  # its own row in the tables
 
 
 def test_joint_mode_rejects_continual_methods(compose_cfg, tmp_path):
