@@ -1,7 +1,8 @@
 # @package _global_
-# The README's main job (with method=kdf_plus): the 4-step protocol on the embedded synthetic
-# benchmark, trimmed to fit a 2-core laptop CPU in under 15 minutes. NOT the paper's sizes: a reduced
-# PointNetVLAD (pointnetvlad_small), fewer points per cloud and fewer epochs; see docs/choices.md.
+# The README's main job: the 4-step protocol on the embedded synthetic benchmark, trimmed for a
+# 2-core laptop CPU (fine-tuning about 8 minutes; KDF+ does not fit 15 minutes yet). NOT the paper's
+# sizes: a reduced PointNetVLAD (pointnetvlad_small), 512 points, 10 epochs, the batch capped at 64;
+# see docs/choices.md. The benchmark is calibrated on this preset (docs/benchmark.md).
 defaults:
   - override /backbone: pointnetvlad_small
   - override /trainer: demo
