@@ -27,7 +27,8 @@ def _load(run: Path) -> dict:
 
 def _last_epoch_stats(run: Path, T: int) -> tuple[list[float], list[float]]:
     """Per domain: active-triplet share and embedding norm averaged over its last logged epoch's steps."""
-    rows = list(csv.DictReader(open(run / "logs" / "metrics.csv")))
+    with open(run / "logs" / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
     active, norm = [], []
     for t in range(T):
         steps = [r for r in rows if r.get("domain") and float(r["domain"]) == t and r.get("embedding_norm")]

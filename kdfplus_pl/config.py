@@ -22,6 +22,11 @@ def domain_configs(cfg: DictConfig) -> list[dict[str, Any]]:
     return out
 
 
+def is_joint(cfg: DictConfig) -> bool:
+    """protocol.mode=joint: one model trained on every domain at once (the upper bound)."""
+    return cfg.protocol.get("mode", "sequential") == "joint"
+
+
 def _check(cond: bool, message: str) -> None:
     if not cond:
         raise ConfigError(message)

@@ -30,7 +30,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from kdfplus_pl.callbacks import BatchExpansion, CheckpointOnSigterm, FaultInjection, MemoryUpdate
-from kdfplus_pl.config import domain_configs, validate_config
+from kdfplus_pl.config import domain_configs, is_joint, validate_config
 from kdfplus_pl.data.datamodule import DomainDataModule
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.data.store import DomainStore
@@ -80,7 +80,7 @@ def run_id(cfg: DictConfig) -> str:
         _drop(plain, key)
     digest = hashlib.sha256(json.dumps(plain, sort_keys=True, default=str).encode()).hexdigest()[:10]
     name = f"{cfg.method.name}-{cfg.backbone.name}-seed{cfg.seed}-{digest}"
-    if cfg.protocol.get("mode", "sequential") == "joint":
+    if is_joint(cfg):
         name = f"joint-{name}"
     job = slurm_job()
     return f"slurm-{job}-{name}" if job else name
@@ -257,7 +257,7 @@ def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> 
     loggers = _make_loggers(cfg, run_dir, resume_step=state.step_offset if completed >= 0 else None)
     module.protocol_loggers = loggers
     log_config(loggers, OmegaConf.to_container(cfg, resolve=True))
-    joint = cfg.protocol.get("mode", "sequential") == "joint"
+    joint = is_joint(cfg)
     try:
         # Joint training (the upper bound) is one stage on every domain's clouds at once.
         last = 1 if joint else min(cfg.protocol.get("stop_after") or T, T)
@@ -278,7 +278,7 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     """Domain t: fit, then the boundary (fusion → evaluate → memory update), then the checkpoint."""
     names, T, method = state.names, len(state.names), module.method
     t_dom = time.perf_counter()
-    joint = cfg.protocol.get("mode", "sequential") == "joint"
+    joint = is_joint(cfg)
     if joint:
         print(f"[kdfplus] joint training on all {T} domains at once: {', '.join(names)}", flush=True)
     else:
@@ -355,7 +355,7 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
     names, T = state.names, len(state.names)
     k = state.done + 1
     # The joint upper bound is its own row in the tables ("Joint" in the paper's), not fine-tuning.
-    method = "joint" if cfg.protocol.get("mode", "sequential") == "joint" else cfg.method.name
+    method = "joint" if is_joint(cfg) else cfg.method.name
     # A run stopped early (protocol.stop_after) reports the protocol of its first k domains.
     R = [row[:k] for row in state.R[:k]]
     results = write_results_json(

@@ -87,6 +87,22 @@ class EvalDataset(Dataset):
         return {"clouds": torch.from_numpy(np.ascontiguousarray(self.store.clouds[rows])), "index": torch.from_numpy(local)}
 
 
+def gather_by_part(parts, which: np.ndarray, local: np.ndarray) -> dict[str, torch.Tensor]:
+    """One batch from several PairDatasets: sample i is ``parts[which[i]]``'s clouds ``local[i]``, in order.
+
+    ``parts`` is anything indexed by the ids in ``which`` (a list, or a dict by domain id). Each part
+    is read once, with one vectorised fetch, and the samples are put back in the requested order.
+    """
+    batches, order = [], []
+    for k in np.unique(which):
+        sel = np.flatnonzero(which == k)
+        batches.append(parts[int(k)].__getitems__(local[sel].tolist()))
+        order.append(sel)
+    batch = {key: torch.cat([b[key] for b in batches]) for key in batches[0]}
+    inverse = torch.from_numpy(np.argsort(np.concatenate(order)))
+    return {key: v[inverse] for key, v in batch.items()}
+
+
 class ConcatPairDataset(Dataset):
     """Several domains' training clouds in one index space (joint training)."""
 
@@ -100,14 +116,7 @@ class ConcatPairDataset(Dataset):
     def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
         idx = np.asarray(indices, np.int64)
         which = np.searchsorted(self.offsets, idx, side="right") - 1
-        batches, order = [], []
-        for k in np.unique(which):
-            sel = np.flatnonzero(which == k)
-            batches.append(self.parts[k].__getitems__((idx[sel] - self.offsets[k]).tolist()))
-            order.append(sel)
-        batch = {key: torch.cat([b[key] for b in batches]) for key in batches[0]}
-        inverse = torch.from_numpy(np.argsort(np.concatenate(order)))
-        batch = {key: v[inverse] for key, v in batch.items()}
+        batch = gather_by_part(self.parts, which, idx - self.offsets[which])
         batch["index"] = torch.from_numpy(idx)  # ids in the joint index space
         return batch
 

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from kdfplus_pl.data.datamodule import PairDataset
+from kdfplus_pl.data.datamodule import PairDataset, gather_by_part
 from kdfplus_pl.data.sampler import PairBatchSampler
 from kdfplus_pl.data.store import DomainStore
 from kdfplus_pl.data.tuples import Csr
@@ -56,15 +56,7 @@ class MemoryDataset(Dataset):
 
     def __getitems__(self, slots: list[int]) -> dict[str, torch.Tensor]:
         slots = np.asarray(slots, np.int64)
-        parts, order = [], []
-        for d, view in self.views.items():
-            sel = np.flatnonzero(self.domain[slots] == d)
-            if len(sel):
-                parts.append(view.__getitems__(self.local[slots[sel]].tolist()))
-                order.append(sel)
-        batch = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-        inverse = np.argsort(np.concatenate(order))
-        batch = {k: v[torch.from_numpy(inverse)] for k, v in batch.items()}
+        batch = gather_by_part(self.views, self.domain[slots], self.local[slots])
         batch["index"] = torch.from_numpy(slots)  # memory slot ids
         return batch
 

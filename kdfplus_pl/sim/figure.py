@@ -31,7 +31,7 @@ def raw_scan(world_name: str, sensor: str, seed: int, preset: str, scan: int, tr
     world = src.world()
     traj = src.trajectory(world, traversal)
     scene = world.scene(seed, traversal, float(src.sizes["scene_change"]))
-    pts = src.simulate(world, scene, traj, scan, np.random.default_rng([seed, 777, traversal, scan]), max_range)
+    pts = src.simulate(world, scene, traj, scan, src.scan_rng(traversal, scan), max_range)
     return pts[np.linalg.norm(pts[:, :2], axis=1) <= max_range]
 
 

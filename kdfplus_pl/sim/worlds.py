@@ -102,6 +102,11 @@ class World:
                          np.broadcast_to(z0, (n,)), np.broadcast_to(z0, (n,)) + np.broadcast_to(height, (n,))], 1)
         self.boxes.append((rows.astype(np.float32), kind))
 
+    def add_cars(self, rng, s, side, offset, yaw_extra=0.0) -> None:
+        """Parked cars: 3.8-4.9 m long, 1.8 m wide, 1.4-1.9 m tall."""
+        n = len(np.atleast_1d(s))
+        self.add_boxes(CAR, s, side, offset, rng.uniform(3.8, 4.9, n), 1.8, rng.uniform(1.4, 1.9, n), yaw_extra=yaw_extra)
+
     def add_poles(self, s, side, offset, radius, height) -> None:
         s = np.atleast_1d(np.asarray(s, np.float64))
         if not len(s):
@@ -253,7 +258,7 @@ def _urban_blocks(rng, route) -> World:
         signs = _poisson_s(rng, L, 3.0)
         w.add_poles(signs, side, 6.8, 0.05, rng.uniform(2.2, 3.0, len(signs)))
         cars = _poisson_s(rng, L, 6.0)
-        w.add_boxes(CAR, cars, side, 6.0 - 1.1, rng.uniform(3.8, 4.9, len(cars)), 1.8, rng.uniform(1.4, 1.9, len(cars)))
+        w.add_cars(rng, cars, side, 6.0 - 1.1)
         trees = _poisson_s(rng, L, 3.0)
         w.add_trees(rng, trees, side, 7.2, crown=(1.2, 2.8), trunk=(2.0, 3.5))
         kiosks = _poisson_s(rng, L, 0.6)
@@ -288,10 +293,9 @@ def _campus(rng, route) -> World:
             n_cols = int(rng.integers(6, 13))
             along = lot + (np.arange(n_cols) - n_cols / 2) * 2.6
             for row_off in (rng.uniform(8, 12), rng.uniform(14, 18)):
-                w.add_boxes(CAR, along, side, row_off, rng.uniform(3.8, 4.9, n_cols), 1.8,
-                            rng.uniform(1.4, 1.9, n_cols), yaw_extra=math.pi / 2)
+                w.add_cars(rng, along, side, row_off, yaw_extra=math.pi / 2)
         kerb = _poisson_s(rng, L, 1.5)
-        w.add_boxes(CAR, kerb, side, 4.0 - 1.1, rng.uniform(3.8, 4.9, len(kerb)), 1.8, rng.uniform(1.4, 1.9, len(kerb)))
+        w.add_cars(rng, kerb, side, 4.0 - 1.1)
         small = _poisson_s(rng, L, 2.0)
         w.add_boxes(SMALL, small, side, rng.uniform(5, 9, len(small)), rng.uniform(1, 3, len(small)), 0.8,
                     rng.uniform(1, 1.5, len(small)))
@@ -337,7 +341,7 @@ def _riverside(rng, route) -> World:
     benches = _poisson_s(rng, L, 1.5)
     w.add_boxes(SMALL, benches, rng.choice([-1.0, 1.0], len(benches)), 5.0, 1.8, 0.6, 0.9)
     cars = _poisson_s(rng, L, 0.8)
-    w.add_boxes(CAR, cars, 1.0, 3.5 - 1.0, rng.uniform(3.8, 4.9, len(cars)), 1.8, rng.uniform(1.4, 1.9, len(cars)))
+    w.add_cars(rng, cars, 1.0, 3.5 - 1.0)
     return w
 
 
@@ -366,11 +370,9 @@ def _suburb(rng, route) -> World:
         garden = _poisson_s(rng, L, 6.0)
         w.add_trees(rng, garden, side, rng.uniform(7, 22, len(garden)), crown=(1.8, 4), trunk=(2, 4.5))
         drive = rng.random(n) < 0.5  # cars in driveways, nose to the street
-        w.add_boxes(CAR, s[drive] - lot[drive] / 2 + 2.0, side, rng.uniform(7.5, 9.5, drive.sum()),
-                    rng.uniform(3.8, 4.9, drive.sum()), 1.8, rng.uniform(1.4, 1.9, drive.sum()), yaw_extra=math.pi / 2)
+        w.add_cars(rng, s[drive] - lot[drive] / 2 + 2.0, side, rng.uniform(7.5, 9.5, drive.sum()), yaw_extra=math.pi / 2)
         street = _poisson_s(rng, L, 2.5)
-        w.add_boxes(CAR, street, side, 4.5 - 1.1, rng.uniform(3.8, 4.9, len(street)), 1.8,
-                    rng.uniform(1.4, 1.9, len(street)))
+        w.add_cars(rng, street, side, 4.5 - 1.1)
         boxes = _poisson_s(rng, L, 3.0)
         w.add_poles(boxes, side, 5.8, 0.08, 1.2)  # mailboxes / bollards
     poles = _every(rng, L, 40.0)

@@ -141,6 +141,10 @@ class SyntheticSource:
         return centres, 0.03 * L + 8.0  # two regions hold out about 15% of the loop
 
     # ------------------------------------------------------------------ scans
+    def scan_rng(self, t: int, i: int) -> np.random.Generator:
+        """Scan i of traversal t draws from its own generator: the output does not depend on the workers."""
+        return np.random.default_rng([self.seed, 777, t, i])
+
     def simulate(self, world: World, scene, traj: dict[str, np.ndarray], i: int, rng: np.random.Generator,
                  max_range: float) -> np.ndarray:
         """Raw scan ``i`` of a trajectory (N, 3) in metres, in the vehicle frame."""
@@ -228,7 +232,7 @@ def _simulate_chunk(source: SyntheticSource, world: World, scene, traj, t: int, 
 
     out = np.empty((len(idx), preprocess.num_points, 3), np.float32)
     for k, i in enumerate(idx):
-        rng = np.random.default_rng([source.seed, 777, t, i])
+        rng = source.scan_rng(t, i)
         raw = source.simulate(world, scene, traj, i, rng, preprocess.max_range)
         out[k] = preprocess_scan(raw, preprocess, rng, source=f"{source.names['world']}/run{t}/scan{i}")
     return t, idx, out
