@@ -9,8 +9,12 @@ defaults:
   - trainer: default
   - logger: csv
   - experiment: null
+  - domain: null          # kdfplus-prepare domain=<name>: prepare that one domain (conf/domain/)
 
 seed: 0
+# Where the real datasets live, in their public layouts (docs/datasets.md); the real domains'
+# source.root defaults to it. Not needed for the embedded synthetic benchmark.
+data_root: ${oc.env:KDFPLUS_DATA_ROOT,null}
 log_every_n_steps: 10
 
 data:

@@ -72,11 +72,16 @@ def _prepare(cfg: DictConfig):
     from kdfplus_pl.config import domain_configs
     from kdfplus_pl.data.prepare import prepare_domain
 
-    for d in domain_configs(cfg):
+    from omegaconf import OmegaConf
+
+    # `domain=<name>` prepares that one domain; otherwise every domain of the protocol.
+    domains = [OmegaConf.to_container(cfg.domain, resolve=True)] if cfg.get("domain") else domain_configs(cfg)
+    for d in domains:
         store = prepare_domain(d, cfg.data)
         c = store.manifest["counts"]
-        print(f"{store.name}: {store.root}  clouds={c['clouds']} train={c['train']} eval={c['eval']} "
-              f"queries={c['eval_queries']} runs={c['runs']}")
+        print(f"{store.name}: {store.root}  train={c['train']} test={c['eval_queries']} "
+              f"(evaluation clouds {c['eval']}, {store.evaluation['kind']} over {store.evaluation['groups']}; "
+              f"runs {c['runs']}, clouds {c['clouds']})")
 
 
 @_guarded

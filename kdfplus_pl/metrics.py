@@ -5,7 +5,8 @@ Three groups:
 * neighbour search: :func:`nearest_neighbours` (torch, chunked ``cdist`` + ``topk``)
   and :func:`nearest_neighbours_faiss` (``faiss.IndexFlatL2``, used by the benchmark);
 * retrieval recall: :func:`recall_at_k`, :func:`recall_at_one_percent` and the
-  Oxford / PointNetVLAD cross-traversal protocol :func:`multi_session_recall`;
+  Oxford / PointNetVLAD cross-traversal protocol :func:`multi_session_recall` and the
+  MulRan / KITTI revisit protocol :func:`single_session_recall`;
 * continual metrics on a recall matrix ``R`` (row ``l`` = after training step ``l``,
   column ``t`` = evaluated on domain ``t``, percent): :func:`mean_recall_at_1`,
   :func:`forgetting`, :func:`forgetting_common` and their per-step curves.
@@ -33,6 +34,7 @@ __all__ = [
     "recall_at_one_percent",
     "one_percent_k",
     "multi_session_recall",
+    "single_session_recall",
     "mean_recall_at_1",
     "forgetting",
     "forgetting_common",
@@ -309,6 +311,78 @@ def multi_session_recall(
         "recall_at_1pct": float(np.mean(r1pct)) if r1pct else float("nan"),
         "num_pairs": len(r1),
         "num_queries": num_queries,
+    }
+
+
+def single_session_recall(
+    embeddings: Any,
+    positions: Any,
+    timestamps: Any,
+    threshold: float,
+    exclusion_s: float = 90.0,
+    chunk_size: int = 1024,
+) -> dict[str, float | int]:
+    """MulRan / KITTI single-session (revisit) evaluation of one sequence.
+
+    Frames are taken in time order. A frame ``q`` is a query once at least
+    ``exclusion_s`` seconds of the sequence lie before it (``t_q - t_0 >= exclusion_s``);
+    its database is every frame more than ``exclusion_s`` older (``t < t_q - exclusion_s``);
+    it is a *revisit* when a database frame lies within ``threshold`` metres
+    (inclusive). Recall@1 = revisits whose nearest database descriptor is within
+    ``threshold`` / revisits. Recall@1% uses ``k = max(round(|database_q| / 100), 1)``
+    per query. InCloud's evaluator includes one frame inside the window (an
+    off-by-one); this follows the stated rule (docs/datasets.md).
+
+    Returns ``{"recall_at_1", "recall_at_1pct"}`` in percent (``nan`` without
+    revisits), ``"num_queries"`` (revisits) and ``"num_candidates"`` (frames past the
+    first ``exclusion_s`` seconds).
+    """
+    emb = _as_float_matrix(embeddings, "embeddings")
+    pos = np.asarray(positions.detach().cpu().numpy() if isinstance(positions, torch.Tensor) else positions,
+                     dtype=np.float64)
+    ts = np.asarray(timestamps.cpu().numpy() if isinstance(timestamps, torch.Tensor) else timestamps,
+                    dtype=np.float64).reshape(-1)
+    n = emb.shape[0]
+    if pos.ndim == 1:
+        pos = pos[:, None]
+    if pos.shape[0] != n or ts.shape[0] != n:
+        raise ValueError(f"embeddings ({n}), positions ({pos.shape[0]}) and timestamps ({ts.shape[0]}) "
+                         "must have the same length")
+    if not threshold >= 0 or not exclusion_s >= 0:
+        raise ValueError(f"threshold ({threshold!r}) and exclusion_s ({exclusion_s!r}) must be >= 0")
+    order = np.argsort(ts, kind="stable")
+    ts, pos, emb = ts[order], pos[order], emb[torch.as_tensor(order, device=emb.device)]
+    # database of frame q: the prefix [0, size[q]) of frames older than t_q - exclusion_s
+    size = np.searchsorted(ts, ts - exclusion_s, side="left")
+    cand = np.flatnonzero((ts - ts[0] >= exclusion_s) & (size > 0)) if n else np.zeros(0, np.int64)
+    hits1 = hitspct = revisits = 0
+    pos_t = torch.from_numpy(pos)
+    with torch.no_grad():
+        for start in range(0, cand.size, chunk_size):
+            q = cand[start:start + chunk_size]
+            width = int(size[q].max())
+            live = torch.arange(width)[None, :] < torch.from_numpy(size[q])[:, None]  # (c, width) prefix mask
+            geo = torch.cdist(pos_t[q], pos_t[:width])  # float64: UTM-sized coordinates keep their metres
+            geo = geo.masked_fill(~live, float("inf"))
+            revisit = (geo <= threshold).any(dim=1)
+            if not revisit.any():
+                continue
+            keep = np.flatnonzero(revisit.numpy())
+            qk, gk, lk = q[keep], geo[keep], live[keep]
+            dist = torch.cdist(emb[torch.as_tensor(qk, device=emb.device)], emb[:width]).cpu()
+            dist = dist.masked_fill(~lk, float("inf"))
+            kmax = max(one_percent_k(int(size[qk].max())), 1)
+            _, nn = _canonical_topk(dist, min(kmax, width))
+            true = torch.gather(gk, 1, nn) <= threshold  # (c, kmax) whether each ranked frame is a true match
+            kq = torch.as_tensor([one_percent_k(int(s)) for s in size[qk]])
+            hits1 += int(true[:, 0].sum())
+            hitspct += int((true & (torch.arange(true.shape[1])[None, :] < kq[:, None])).any(dim=1).sum())
+            revisits += len(keep)
+    return {
+        "recall_at_1": 100.0 * hits1 / revisits if revisits else float("nan"),
+        "recall_at_1pct": 100.0 * hitspct / revisits if revisits else float("nan"),
+        "num_queries": int(revisits),
+        "num_candidates": int(cand.size),
     }
 
 

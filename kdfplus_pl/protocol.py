@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import lightning as L
+import numpy as np
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
@@ -40,7 +41,7 @@ from kdfplus_pl.memory.buffer import MemoryBuffer
 from kdfplus_pl.memory.policies import equal_shares
 from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.loggers import finish_loggers, log_config, log_recall_matrix
-from kdfplus_pl.metrics import multi_session_recall
+from kdfplus_pl.metrics import multi_session_recall, single_session_recall
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, write_results_json
 from kdfplus_pl.utils import atomic_torch_save, atomic_write_text
@@ -92,12 +93,36 @@ def resolve_run_dir(cfg: DictConfig) -> Path:
     return Path(str(cfg.output.root)).expanduser() / run_id(cfg)
 
 
-def evaluate_domain(module: ContinualLPRModule, store: DomainStore, batch_size: int, progress: bool) -> dict[str, float]:
-    """Cross-run Recall@1 / Recall@1% of one domain (the Oxford multi-session protocol)."""
+def domain_recall(emb, store: DomainStore) -> dict[str, Any]:
+    """Score one domain's evaluation embeddings by its protocol (the store manifest's ``evaluation``).
+
+    Each evaluation set (group) is scored on its own; the domain's Recall@1 and Recall@1% are the
+    unweighted means over the groups (In-house's three regions, MulRan's sequences 02 and 03), as
+    the CL-LPR evaluators average their files. ``per_group`` keeps each set's Recall@1.
+    """
+    ev, spec, thr = store.eval_arrays(), store.evaluation, store.thresholds.test
+    per_group: dict[str, dict[str, float]] = {}
+    for g, name in enumerate(spec["groups"]):
+        m = ev["group"] == g
+        idx = torch.as_tensor(np.flatnonzero(m))
+        if spec["kind"] == "multi_session":
+            r = multi_session_recall(emb[idx], ev["positions"][m], ev["runs"][m], ev["is_query"][m], thr)
+        else:
+            r = single_session_recall(emb[idx], ev["positions"][m], ev["timestamps"][m], thr,
+                                      float(spec["exclusion_s"]))
+        per_group[name] = r
+    return {
+        "recall_at_1": float(np.mean([r["recall_at_1"] for r in per_group.values()])),
+        "recall_at_1pct": float(np.mean([r["recall_at_1pct"] for r in per_group.values()])),
+        "per_group": {name: float(r["recall_at_1"]) for name, r in per_group.items()},
+    }
+
+
+def evaluate_domain(module: ContinualLPRModule, store: DomainStore, batch_size: int, progress: bool) -> dict[str, Any]:
+    """Recall@1 / Recall@1% of one domain under its own evaluation protocol (see :func:`domain_recall`)."""
     dm = DomainDataModule(store, 0, eval_batch_size=batch_size)
     emb = module.embed(dm.eval_dataloader(), progress=progress, desc=f"evaluating {store.name}")
-    ev = store.eval_arrays()
-    return multi_session_recall(emb, ev["positions"], ev["runs"], ev["is_query"], store.thresholds.test)
+    return domain_recall(emb, store)
 
 
 def build_module(cfg: DictConfig) -> ContinualLPRModule:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 from typing import Any, Mapping
@@ -80,7 +81,8 @@ def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
     except OSError as exc:
         raise DataError(f"cannot create the data folder {root_dir} ({exc}). Fix: set data.root to a writable folder.") from exc
     t0 = time.perf_counter()
-    arrays = source.build(pre)
+    work_dir = root.with_name(root.name + ".partial")  # finished chunks: a killed preparation resumes from them
+    arrays = source.build(pre, work_dir=work_dir)
     store = DomainStore.write(
         root,
         name=name,
@@ -90,5 +92,32 @@ def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
         fingerprint=fingerprint,
         **arrays,
     )
+    shutil.rmtree(work_dir, ignore_errors=True)
     log.info("domain '%s': built store %s in %.1f s (%d clouds)", name, root, time.perf_counter() - t0, len(store.clouds))
+    check_counts(store, domain_cfg.get("expected_counts"))
     return store
+
+
+def check_counts(store: DomainStore, expected: Mapping | None, tolerance: float = 0.05) -> list[str]:
+    """Warn when a store's train / test counts differ from the expected ones (the paper's Table III)
+    by more than ``tolerance``; a wrong test region, sequence or 90 s rule shows at once.
+
+    "test" counts the evaluation queries (multi-session) or the evaluation frames (single-session,
+    where every frame past the first 90 s may query). Returns the warnings.
+    """
+    if not expected:
+        return []
+    c = store.manifest["counts"]
+    have = {"train": c["train"], "test": c["eval_queries"]}
+    out = []
+    for key, want in dict(expected).items():
+        if key not in have:
+            raise ConfigError(f"domain '{store.name}': expected_counts.{key} is unknown; use train and test.")
+        if want and abs(have[key] - want) > tolerance * want:
+            out.append(f"domain '{store.name}': {have[key]} {key} clouds, but the paper's Table III has about {want} "
+                       f"(more than {tolerance:.0%} apart). If this is the full dataset, check the test regions, the "
+                       "sequences and the evaluation rule (docs/datasets.md).")
+    for msg in out:
+        log.warning(msg)
+        print(f"[kdfplus] warning: {msg}", flush=True)
+    return out

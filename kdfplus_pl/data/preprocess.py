@@ -3,6 +3,10 @@
     raw (N, >=3) -> crop_range -> remove_ground_ransac -> downsample_to_count
                  -> normalise_unit -> (num_points, 3) float32 in [-1, 1]
 
+With ``ground_range`` set (MulRan, KITTI: 80 m) the ground plane is fitted on
+the scan cropped to [min_range, ground_range] and only then is the scan cut to
+``max_range``, as the CL-LPR MulRan preparation does it (0.1-80 m, ground, <= 25 m).
+
 This follows the MulRan / CL-LPR benchmark preparation (range crop, ground
 removal, voxel downsampling to a fixed count, centring and scaling), but every
 step is vectorised numpy so one ~122k-point KITTI scan takes tens of ms.
@@ -50,6 +54,7 @@ class PreprocessConfig:
     num_points: int = 4096
     min_range: float = 0.1  # metres, drop points closer (sensor body)
     max_range: float = 25.0  # metres, crop (MulRan CL-LPR keeps <= 25 m after ground removal)
+    ground_range: float | None = None  # metres: fit the ground within this range, then crop to max_range
     remove_ground: bool = True
     ground_distance: float = 0.2  # metres, RANSAC plane inlier distance
     ransac_iterations: int = 250
@@ -72,6 +77,13 @@ class PreprocessConfig:
             raise bad("min_range", ">= 0 m", "use 0 to keep every point, or ~0.1-3 m to drop the sensor body")
         if self.max_range <= self.min_range:
             raise bad("max_range", f"> min_range ({self.min_range} m)", "use e.g. 25 m (MulRan/CL-LPR) or 80 m")
+        if self.ground_range is not None:
+            g = self.ground_range
+            if isinstance(g, bool) or not isinstance(g, (int, float, np.floating, np.integer)) or not (
+                math.isfinite(g) and g >= self.max_range
+            ):
+                raise bad("ground_range", f"null or a number of metres >= max_range ({self.max_range} m)",
+                          "use null (crop first) or the sensor range, e.g. 80 m for MulRan")
         if not isinstance(self.remove_ground, (bool, np.bool_)):
             raise bad("remove_ground", "true or false", "set a boolean")
         if self.remove_ground:
@@ -348,8 +360,9 @@ def preprocess_scan(
             f"the file is corrupt, or the reader must drop invalid returns first."
         )
 
-    lim = f"{cfg.min_range:g}–{cfg.max_range:g} m"
-    xyz = crop_range(xyz, cfg.min_range, cfg.max_range)
+    first = cfg.max_range if cfg.ground_range is None else float(cfg.ground_range)
+    lim = f"{cfg.min_range:g}–{first:g} m"
+    xyz = crop_range(xyz, cfg.min_range, first)
     if len(xyz) < MIN_POINTS:
         raise DataError(
             f"scan {source} has only {len(xyz)} points within {lim} (need >= {MIN_POINTS}): "
@@ -360,6 +373,13 @@ def preprocess_scan(
         if len(xyz) < MIN_POINTS:
             raise DataError(
                 f"scan {source} has only {len(xyz)} points within {lim} after ground removal "
+                f"(need >= {MIN_POINTS}): check the sensor range settings or the file."
+            )
+    if cfg.ground_range is not None:
+        xyz = crop_range(xyz, cfg.min_range, cfg.max_range)
+        if len(xyz) < MIN_POINTS:
+            raise DataError(
+                f"scan {source} has only {len(xyz)} non-ground points within {cfg.max_range:g} m "
                 f"(need >= {MIN_POINTS}): check the sensor range settings or the file."
             )
 

@@ -13,8 +13,16 @@ ends in this one format, so nothing downstream knows where a domain came from:
 ``nonneg_ptr/..idx``   CSR non-negatives (train-local ids, self included)
 ``eval_idx.npy``       indices of the evaluation clouds (databases of every run)
 ``eval_query.npy``     (len(eval_idx),) bool: the evaluation cloud is also a query
-``manifest.json``      source, thresholds, counts, preprocessing, per-file sha256, version
+``eval_group.npy``     (len(eval_idx),) int32: which evaluation set the cloud belongs to
+``manifest.json``      source, thresholds, counts, preprocessing, evaluation protocol, sha256s, version
 =====================  ==========================================================
+
+The manifest's ``evaluation`` says how a domain is scored, per evaluation set
+(group): ``multi_session`` (Oxford, In-house: every ordered pair of runs, a
+query's true matches within ``thresholds.test``) or ``single_session`` (MulRan,
+KITTI: revisits within one sequence, database older than ``exclusion_s``).
+A domain's Recall@1 is the mean over its groups (In-house: business,
+residential, university; MulRan: sequences 02 and 03).
 
 Only safe formats are written (``.npy`` without pickles, JSON). A store is
 written into a temporary folder and renamed into place, so a killed
@@ -36,7 +44,7 @@ import numpy as np
 from kdfplus_pl.data.tuples import Csr, build_tuples
 from kdfplus_pl.errors import DataError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: evaluation groups and the single-session protocol
 ARRAYS = (
     "clouds",
     "positions",
@@ -49,7 +57,9 @@ ARRAYS = (
     "nonneg_idx",
     "eval_idx",
     "eval_query",
+    "eval_group",
 )
+EVAL_KINDS = ("multi_session", "single_session")
 
 
 @dataclass(frozen=True)
@@ -93,6 +103,7 @@ class DomainStore:
     non_negatives: Csr
     eval_idx: np.ndarray
     eval_query: np.ndarray
+    eval_group: np.ndarray
 
     @property
     def name(self) -> str:
@@ -101,6 +112,11 @@ class DomainStore:
     @property
     def thresholds(self) -> Thresholds:
         return Thresholds(**self.manifest["thresholds"])
+
+    @property
+    def evaluation(self) -> dict[str, Any]:
+        """{"kind": multi_session | single_session, "groups": [names], "exclusion_s": seconds (single)}."""
+        return self.manifest["evaluation"]
 
     @property
     def num_points(self) -> int:
@@ -123,10 +139,22 @@ class DomainStore:
         source: dict[str, Any],
         preprocess: dict[str, Any],
         fingerprint: str,
+        eval_group: np.ndarray | None = None,
+        evaluation: dict[str, Any] | None = None,
     ) -> "DomainStore":
-        """Build tuples, validate, and write the store atomically. Returns the opened store."""
+        """Build tuples, validate, and write the store atomically. Returns the opened store.
+
+        ``eval_group`` (one int per cloud; default 0) names each evaluation cloud's set,
+        ``evaluation`` the protocol (default: one multi-session set named "all").
+        """
         root = Path(root)
         thresholds.validate(f"domain '{name}'")
+        evaluation = dict(evaluation or {"kind": "multi_session", "groups": ["all"]})
+        if evaluation.get("kind") not in EVAL_KINDS:
+            raise DataError(f"domain '{name}': evaluation kind {evaluation.get('kind')!r} is not one of {EVAL_KINDS}.")
+        if evaluation["kind"] == "single_session":
+            evaluation.setdefault("exclusion_s", 90.0)
+        evaluation.setdefault("groups", ["all"])
         clouds = np.ascontiguousarray(clouds, dtype=np.float32)
         n = len(clouds)
         train_idx = np.flatnonzero(train_mask).astype(np.int64)
@@ -144,7 +172,11 @@ class DomainStore:
             "nonneg_idx": non_negatives.idx,
             "eval_idx": eval_idx,
             "eval_query": np.asarray(query_mask, bool)[eval_idx],
+            "eval_group": (np.zeros(n, np.int32) if eval_group is None else np.asarray(eval_group, np.int32))[eval_idx],
         }
+        if len(arrays["eval_group"]) and not (0 <= arrays["eval_group"].min() and
+                                              arrays["eval_group"].max() < len(evaluation["groups"])):
+            raise DataError(f"domain '{name}': eval_group ids must index evaluation groups {evaluation['groups']}.")
         for key in ("positions", "runs", "timestamps"):
             if len(arrays[key]) != n:
                 raise DataError(f"domain '{name}': {key} has {len(arrays[key])} rows but there are {n} clouds.")
@@ -164,6 +196,7 @@ class DomainStore:
             "source": source,
             "preprocess": preprocess,
             "thresholds": vars(thresholds),
+            "evaluation": evaluation,
             "counts": {
                 "clouds": int(n),
                 "points_per_cloud": int(clouds.shape[1]),
@@ -179,10 +212,16 @@ class DomainStore:
             json.dump(manifest, f, indent=2)
             f.flush()
             os.fsync(f.fileno())
+        try:
+            # Validate before the rename: a store that cannot be trained or scored never looks complete.
+            DomainStore.open(tmp, verify=False)
+        except DataError as exc:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise DataError(str(exc).replace(str(tmp), str(root))) from None
         if root.exists():
             shutil.rmtree(root)
         os.replace(tmp, root)
-        return DomainStore.open(root)
+        return DomainStore.open(root, verify=False)  # just written and hashed
 
     # ------------------------------------------------------------------- open
     @staticmethod
@@ -249,6 +288,7 @@ class DomainStore:
             non_negatives=Csr(arrays["nonneg_ptr"], arrays["nonneg_idx"]),
             eval_idx=arrays["eval_idx"],
             eval_query=arrays["eval_query"],
+            eval_group=arrays["eval_group"],
         )
         store.validate()
         return store
@@ -264,19 +304,46 @@ class DomainStore:
                 "triplet can be formed. Fix: check the poses (units, columns), or raise "
                 "thresholds.train_positive."
             )
-        if len(np.unique(self.runs[self.eval_idx])) < 2 or not self.eval_query.any():
-            raise DataError(
-                f"{where}: the evaluation set needs at least two runs and some queries (cross-run retrieval). "
-                "Fix: check the test regions and the run folders."
-            )
+        ev = self.evaluation
+        for g, group in enumerate(ev["groups"]):
+            members = self.eval_group == g
+            label = f"{where}, evaluation set '{group}'"
+            if not members.any():
+                raise DataError(f"{label} is empty. Fix: check the test runs / sequences of this domain.")
+            if ev["kind"] == "multi_session":
+                if len(np.unique(self.runs[self.eval_idx[members]])) < 2 or not self.eval_query[members].any():
+                    raise DataError(
+                        f"{label}: multi-session evaluation needs at least two runs and some queries (cross-run "
+                        "retrieval). Fix: check the test regions and the run folders."
+                    )
+            elif self.eval_truth_count(g) == 0:
+                raise DataError(
+                    f"{label}: no query has a true match (a frame within {self.thresholds.test} m that is more than "
+                    f"{ev['exclusion_s']} s older), so Recall@1 is undefined. Fix: check the poses and timestamps "
+                    "(units: seconds, metres), or use a sequence that revisits places."
+                )
+
+    def eval_truth_count(self, group: int) -> int:
+        """Single-session: how many frames of evaluation set ``group`` are revisits (have a true match)."""
+        from scipy.spatial import cKDTree
+
+        rows = self.eval_idx[self.eval_group == group]
+        t = self.timestamps[rows]
+        order = np.argsort(t, kind="stable")
+        t, pos = t[order], self.positions[rows][order]
+        size = np.searchsorted(t, t - float(self.evaluation["exclusion_s"]), side="left")
+        hits = cKDTree(pos).query_ball_point(pos, r=self.thresholds.test)
+        return int(sum(1 for q, h in enumerate(hits) if size[q] > 0 and min(h) < size[q]))
 
     # ------------------------------------------------------------ eval truth
     def eval_arrays(self) -> dict[str, np.ndarray]:
-        """Positions, runs and query flags of the evaluation clouds, in eval order."""
+        """Positions, runs, timestamps, query flags and groups of the evaluation clouds, in eval order."""
         return {
             "positions": self.positions[self.eval_idx],
             "runs": self.runs[self.eval_idx],
+            "timestamps": self.timestamps[self.eval_idx],
             "is_query": self.eval_query,
+            "group": self.eval_group,
         }
 
 

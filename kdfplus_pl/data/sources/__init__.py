@@ -3,18 +3,43 @@
 A source class has ``describe()`` (what determines its output, for the
 manifest), ``fingerprint()`` (hash of that, to reuse a matching store),
 ``max_range`` (metres, for preprocessing; None if the source is already
-preprocessed) and ``build(preprocess_cfg) -> dict of arrays``.
+preprocessed) and ``build(preprocess_cfg, work_dir) -> dict of arrays`` (the
+arguments of :meth:`DomainStore.write`; ``work_dir`` keeps finished chunks so a
+killed preparation resumes).
+
+Kinds: ``synthetic`` (the embedded benchmark), ``pointnetvlad`` (Oxford,
+In-house), ``mulran`` (DCC, Riverside), ``kitti``, ``legacy_pickle`` (InCloud /
+MinkLoc3D pickles). docs/datasets.md has the layouts.
 """
 
 from __future__ import annotations
 
+import inspect
+
+from kdfplus_pl.data.sources.kitti import KittiSource
+from kdfplus_pl.data.sources.legacy_pickle import LegacyPickleSource
+from kdfplus_pl.data.sources.mulran import MulRanSource
+from kdfplus_pl.data.sources.pointnetvlad import PointNetVladSource
 from kdfplus_pl.data.sources.synthetic import SyntheticSource
 from kdfplus_pl.errors import ConfigError
 
-SOURCES = {"synthetic": SyntheticSource}
+SOURCES = {
+    "synthetic": SyntheticSource,
+    "pointnetvlad": PointNetVladSource,
+    "mulran": MulRanSource,
+    "kitti": KittiSource,
+    "legacy_pickle": LegacyPickleSource,
+}
 
 
 def make_source(kind: str, **kwargs):
     if kind not in SOURCES:
         raise ConfigError(f"domain source kind={kind!r} is unknown. Available: {sorted(SOURCES)}.")
-    return SOURCES[kind](**kwargs)
+    cls = SOURCES[kind]
+    params = inspect.signature(cls.__init__).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        unknown = sorted(set(kwargs) - set(params) - {"self"})
+        if unknown:
+            allowed = sorted(set(params) - {"self"})
+            raise ConfigError(f"domain source kind={kind}: unknown key(s) {unknown} (a typo?). Allowed: {allowed}.")
+    return cls(**kwargs)

@@ -33,10 +33,12 @@ from dataclasses import asdict
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from kdfplus_pl.data.sources.files import load_chunk, save_chunk
 from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.sim.sensors import SENSORS, SensorSpec, pushbroom_submap, spinning_scan
 from kdfplus_pl.sim.worlds import LAYOUTS, World, make_world
@@ -164,7 +166,7 @@ class SyntheticSource:
         line_poses = np.column_stack([p, road + 0.3 * yaw_noise])
         return pushbroom_submap(spec, scene, line_poses, pose, rng, max_range, water=world.water)
 
-    def build(self, preprocess) -> dict[str, np.ndarray]:
+    def build(self, preprocess, work_dir=None) -> dict[str, np.ndarray]:
         """Simulate all traversals and preprocess every scan. Returns store arrays and masks."""
         from tqdm.auto import tqdm
 
@@ -183,18 +185,32 @@ class SyntheticSource:
         bar = tqdm(total=n_trav * n_scan, desc=f"simulating {self.names['world']} ({self.names['sensor']})", leave=False)
         args = [(self, world, scenes[t], trajs[t], t, idx, preprocess) for t, idx in jobs]
         done: set[int] = set()
+        # Finished chunks are kept in the store's work folder (its name carries the fingerprint), so a
+        # killed generation resumes with them.
+        work = Path(work_dir) if work_dir is not None else None
+        if work is not None:
+            work.mkdir(parents=True, exist_ok=True)
+        cache = [work / f"sim-{k:04d}.npy" if work is not None else None for k in range(len(jobs))]
 
-        def store(k: int, result) -> None:
+        def store(k: int, result, save: bool = True) -> None:
             t, idx, out = result
             clouds[t * n_scan + np.asarray(idx)] = out
+            if save and cache[k] is not None:
+                save_chunk(cache[k], out)
             done.add(k)
             bar.update(len(idx))
 
-        if workers > 1:
+        for k, (t, idx) in enumerate(jobs):
+            if cache[k] is not None and cache[k].exists():
+                arr = load_chunk(cache[k], (len(idx), preprocess.num_points, 3))
+                if arr is not None:
+                    store(k, (t, idx, arr), save=False)
+        todo = [k for k in range(len(jobs)) if k not in done]
+        if workers > 1 and len(todo) > 1:
             try:
                 # spawn, not fork: the parent may hold torch's thread pools, which do not survive a fork.
                 with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-                    for k, result in enumerate(pool.map(_simulate_chunk, *zip(*args))):
+                    for k, result in zip(todo, pool.map(_simulate_chunk, *zip(*[args[k] for k in todo]))):
                         store(k, result)
             except BrokenProcessPool:
                 # Typically a script that builds at import time without `if __name__ == "__main__":`,
