@@ -9,6 +9,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
 from kdfplus_pl.cli import config_dir
+from shared_data import SHARED, skipped_real_samples
 
 os.environ.setdefault("WANDB_MODE", "disabled")
 
@@ -47,3 +48,20 @@ def tiny_stores(compose_cfg):
 
     cfg = compose_cfg()
     return [prepare_domain(d, cfg.data) for d in domain_configs(cfg)]
+
+
+_reports = []
+
+
+def pytest_runtest_logreport(report):
+    if report.skipped:
+        _reports.append(report)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Fail the run when real-sample tests were skipped although ../shared/data is present."""
+    skipped = skipped_real_samples(_reports, SHARED.is_dir())
+    if skipped and session.exitstatus == 0:
+        print(f"\nERROR: {len(skipped)} real-sample test(s) skipped although {SHARED} exists: "
+              + ", ".join(skipped[:5]) + ". Fix the path or the sample files; CI must run them.")
+        session.exitstatus = 1

@@ -328,3 +328,14 @@ def test_legacy_pickles_are_read_safely(tmp_path):
     trunc.write_bytes(paths["train"].read_bytes()[:100])
     with pytest.raises(DataError, match=rf"{trunc}.*could not be read"):
         load_pickle(trunc)
+
+
+def test_skipped_real_samples_fail_the_run_only_when_the_data_is_there():
+    from types import SimpleNamespace
+
+    from shared_data import skipped_real_samples
+
+    skip = SimpleNamespace(skipped=True, nodeid="t::real", longrepr=("f", 1, "Skipped: needs ../shared/data (x)"))
+    other = SimpleNamespace(skipped=True, nodeid="t::gpu", longrepr=("f", 1, "Skipped: spconv not installed"))
+    assert skipped_real_samples([skip, other], shared_present=True) == ["t::real"]
+    assert skipped_real_samples([skip, other], shared_present=False) == []
