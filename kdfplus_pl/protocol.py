@@ -214,6 +214,9 @@ class _State:
     step_offset: int = 0
     batch_history: dict[str, list[int]] = field(default_factory=dict)
     untrained: list[float] | None = None
+    # Recall@1 of each evaluation set of domains that have several (In-house's regions, MulRan's
+    # sequences): {step: {domain: {set: R@1}}}
+    per_group: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
 
     def checkpoint(self, module: ContinualLPRModule, buffer: MemoryBuffer | None) -> dict[str, Any]:
         return {
@@ -226,6 +229,7 @@ class _State:
             "step_offset": self.step_offset,
             "batch_history": self.batch_history,
             "untrained_recall_at_1": self.untrained,
+            "per_group": self.per_group,
         }
 
     def restore(self, ckpt: dict[str, Any], module: ContinualLPRModule, buffer: MemoryBuffer | None) -> None:
@@ -239,6 +243,7 @@ class _State:
         self.step_offset = int(ckpt["step_offset"])
         self.batch_history = ckpt.get("batch_history", {})
         self.untrained = ckpt.get("untrained_recall_at_1")
+        self.per_group = ckpt.get("per_group", {})
 
 
 def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> dict[str, Any]:
@@ -351,6 +356,10 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
         res = evaluate_domain(module, stores[e], cfg.eval.batch_size, progress_bar)
         state.R[t][e] = float(res["recall_at_1"])
         state.R1pct[t][e] = float(res["recall_at_1pct"])
+        if len(res["per_group"]) > 1:
+            state.per_group.setdefault(str(t), {})[names[e]] = res["per_group"]
+            print(f"[kdfplus]   {names[e]}: " + ", ".join(f"{g}={v:.1f}" for g, v in res["per_group"].items()),
+                  flush=True)
     if joint:
         # The joint model stands for every step of the protocol: each row of R is its scores, so
         # mR@1 (the last row's mean) is its mean Recall@1 and Forgetting is 0 by construction.
@@ -394,7 +403,8 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
         config=OmegaConf.to_container(cfg, resolve=True),
         extra={"batch_size_history": state.batch_history, "run_dir": str(run_dir),
                "untrained_recall_at_1": state.untrained, "wall_time_s": time.perf_counter() - t_start,
-               "completed_steps": k, "protocol_domains": names},
+               "completed_steps": k, "protocol_domains": names,
+               "recall_at_1_per_group": state.per_group},
     )
     heatmap = plot_recall_heatmap(names[:k], R, run_dir / "recall_matrix.png",
                                   title=f"{method} / {cfg.backbone.name}: Recall@1")

@@ -339,3 +339,38 @@ def test_skipped_real_samples_fail_the_run_only_when_the_data_is_there():
     other = SimpleNamespace(skipped=True, nodeid="t::gpu", longrepr=("f", 1, "Skipped: spconv not installed"))
     assert skipped_real_samples([skip, other], shared_present=True) == ["t::real"]
     assert skipped_real_samples([skip, other], shared_present=False) == []
+
+
+def test_4step_protocol_is_the_papers(compose_cfg):
+    cfg = compose_cfg("protocol=4step", "method=kdf_plus", "data_root=/datasets", tiny=False)
+    d = cfg.protocol.domains
+    assert list(d) == ["oxford", "dcc", "riverside", "inhouse"]
+    assert [d[k].source.kind for k in d] == ["pointnetvlad", "mulran", "mulran", "pointnetvlad"]
+    assert dict(d.oxford.thresholds) == {"train_positive": 10, "train_negative": 50, "test": 25}
+    assert dict(d.dcc.thresholds) == {"train_positive": 10, "train_negative": 20, "test": 10}
+    assert d.dcc.source.root == "/datasets" and list(d.riverside.source.test_sequences) == ["02", "03"]
+    assert len(d.oxford.source.test_regions) == 4 and len(d.inhouse.source.test_regions) == 6
+    assert len(d.oxford.source.groups[0].runs) == 23
+    assert cfg.trainer.max_epochs == 60 and cfg.optim.lr == 1e-4 and list(cfg.optim.lr_milestones) == [30]
+    assert cfg.optim.lr_gamma == 0.1 and cfg.optim.weight_decay == 1e-3
+    assert (cfg.batch.start, cfg.batch.rate, cfg.batch.limit) == (16, 1.4, 256)
+    assert cfg.method.memory.num_pairs == 256 and cfg.data.preprocess.num_points == 4096
+
+
+def test_prepare_cli_one_domain(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    write_mulran(tmp_path / "MulRan", sequences=("01", "02", "03"), frames=40)
+    exe = os.path.join(os.path.dirname(sys.executable), "kdfplus-prepare")
+    cmd = [exe, "domain=dcc", f"data_root={tmp_path}", f"data.root={tmp_path / 'stores'}",
+           "data.preprocess.num_points=64", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "dcc: " in out.stdout and "train=40 test=80" in out.stdout and "single_session over ['02', '03']" in out.stdout
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)  # reused: no scan is read again
+    assert again.returncode == 0 and "preparing DCC" not in again.stdout + again.stderr
+    bad = subprocess.run([*cmd[:2], f"data_root={tmp_path / 'missing'}", *cmd[3:]], capture_output=True, text=True,
+                         timeout=300)
+    assert bad.returncode == 2 and "does not exist" in bad.stderr and "Traceback" not in bad.stderr
