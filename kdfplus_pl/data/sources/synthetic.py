@@ -56,8 +56,9 @@ GENERATOR_VERSION = 2
 #   reverse_every   every k-th traversal drives a stretch of the loop the other way
 #   reverse_fraction share of the loop that stretch covers
 #   ray_scale       rays per scan relative to the sensor's pattern (1 = >= 16k rays)
+#   mount_yaw       degrees the sensor is turned about the vertical on its vehicle (0: x forward)
 _KNOBS = {"scene_change": 0.5, "lateral_offset": 0.5, "heading_noise": 2.0, "reverse_every": 4,
-          "reverse_fraction": 0.2, "ray_scale": 1.0}
+          "reverse_fraction": 0.2, "ray_scale": 1.0, "mount_yaw": 0.0}
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {"traversals": 3, "scans_per_traversal": 36, "route_length": 300.0, "test_regions": 2,
              **_KNOBS, "reverse_every": 3, "ray_scale": 0.25},
@@ -153,7 +154,8 @@ class SyntheticSource:
         spec, sz = self.sensor, self.sizes
         pose = (float(traj["position"][i, 0]), float(traj["position"][i, 1]), float(traj["heading"][i]))
         if spec.kind == "spinning":
-            return spinning_scan(spec, scene, pose, rng, max_range, ray_scale=float(sz["ray_scale"]), water=world.water)
+            return self.mount(spinning_scan(spec, scene, pose, rng, max_range, ray_scale=float(sz["ray_scale"]),
+                                            water=world.water))
         # Push-broom: lines every submap_length / lines metres along the direction of travel.
         n_lines = max(int(round(spec.lines * float(sz["ray_scale"]))), 4)
         direction = -1.0 if traj["reversed"][i] else 1.0
@@ -164,7 +166,21 @@ class SyntheticSource:
         road = np.arctan2(tangent[:, 1], tangent[:, 0]) + (math.pi if direction < 0 else 0.0)
         yaw_noise = math.remainder(float(pose[2] - road[n_lines // 2]), 2 * math.pi)  # arctan2 wraps at +-pi
         line_poses = np.column_stack([p, road + 0.3 * yaw_noise])
-        return pushbroom_submap(spec, scene, line_poses, pose, rng, max_range, water=world.water)
+        return self.mount(pushbroom_submap(spec, scene, line_poses, pose, rng, max_range, water=world.water))
+
+    def mount(self, points: np.ndarray) -> np.ndarray:
+        """Vehicle frame -> sensor frame: the sensor is mounted ``mount_yaw`` degrees about the vertical.
+
+        Real rigs differ so (MulRan's Ouster and the In-house Velodyne are not mounted like Oxford's
+        submap frame), and a network that is not rotation-invariant must relearn a scene seen turned;
+        that is what makes sequential domains interfere (docs/benchmark.md)."""
+        yaw = math.radians(float(self.sizes["mount_yaw"]))
+        if yaw == 0.0:
+            return points
+        c, s = math.cos(yaw), math.sin(yaw)
+        out = points.copy()
+        out[:, 0], out[:, 1] = c * points[:, 0] + s * points[:, 1], -s * points[:, 0] + c * points[:, 1]
+        return out
 
     def build(self, preprocess, work_dir=None) -> dict[str, np.ndarray]:
         """Simulate all traversals and preprocess every scan. Returns store arrays and masks."""
