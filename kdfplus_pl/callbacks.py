@@ -79,6 +79,7 @@ class MemoryUpdate:
     def on_domain_end(self, trainer, module, datamodule, domain_id: int) -> None:
         import numpy as np
 
+        from kdfplus_pl.faults import fault_point
         from kdfplus_pl.memory.sampling import loss_weights, select_pairs
 
         rng = np.random.default_rng([self.seed, 4242, domain_id])
@@ -90,6 +91,7 @@ class MemoryUpdate:
                 self.last_weights = weights
             quota = self.method.memory_policy.new_domain_quota(self.buffer, domain_id)
             anchors, partners = select_pairs(datamodule.store.positives, quota, rng, weights)
+            fault_point("memory_update")
             self.method.memory_policy.insert(self.buffer, domain_id, anchors, partners, rng)
         if trainer is not None and trainer.world_size > 1:
             self.buffer.load_state_dict(trainer.strategy.broadcast(self.buffer.state_dict(), src=0))
@@ -117,6 +119,15 @@ class FaultInjection(L.Callback):
         if not self.fired and pl_module.step_offset + trainer.global_step >= self.step:
             self.fired = True
             os.kill(os.getpid(), self.signum)
+
+
+class FaultPoints(L.Callback):
+    """Passes the ``train_step`` fault point after every training batch (see :mod:`kdfplus_pl.faults`)."""
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        from kdfplus_pl.faults import fault_point
+
+        fault_point("train_step")
 
 
 class CheckpointOnSigterm(L.Callback):

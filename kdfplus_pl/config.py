@@ -53,5 +53,8 @@ def validate_config(cfg: DictConfig) -> None:
                f"takes no continual-learning method: use method=finetune (got method={cfg.method.name}).")
         _check(stop is None, "protocol.stop_after does not apply to protocol.mode=joint (one training stage).")
     _check(cfg.eval.batch_size >= 1, f"eval.batch_size={cfg.eval.batch_size} must be >= 1.")
+    steps = cfg.checkpoint.get("every_n_train_steps")
+    _check(steps is None or (isinstance(steps, int) and steps >= 1),
+           f"checkpoint.every_n_train_steps={steps!r} must be null (one checkpoint per epoch) or an integer >= 1.")
     names = [d["name"] for d in domain_configs(cfg)]
     _check(len(set(names)) == len(names), f"protocol.domains has repeated names {names}; each domain needs its own name.")

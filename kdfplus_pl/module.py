@@ -20,6 +20,7 @@ import lightning as L
 import torch
 from torch import nn
 
+from kdfplus_pl.faults import fault_point
 from kdfplus_pl.data.augment import augment_batch
 from kdfplus_pl.data.datamodule import geometric_masks
 import copy
@@ -112,6 +113,7 @@ class ContinualLPRModule(L.LightningModule):
         for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
             emb = self.backbone(batch["clouds"].to(self.device), gem_rows=False)["embedding"].float()
             collector.update(emb, batch["index"].to(self.device))
+            fault_point("evaluate")
         self.train(was_training)
         return collector.compute()[0].cpu()
 

@@ -30,7 +30,8 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from kdfplus_pl.callbacks import BatchExpansion, CheckpointOnSigterm, FaultInjection, MemoryUpdate
+from kdfplus_pl.callbacks import BatchExpansion, CheckpointOnSigterm, FaultInjection, FaultPoints, MemoryUpdate
+from kdfplus_pl.checkpoints import AtomicCheckpointIO, DomainCheckpoint, resume_checkpoint
 from kdfplus_pl.config import domain_configs, is_joint, validate_config
 from kdfplus_pl.data.datamodule import DomainDataModule
 from kdfplus_pl.data.prepare import prepare_domain
@@ -197,12 +198,6 @@ def requeue_plugins() -> dict[str, Any]:
     return {}
 
 
-def _resume_checkpoint(ckpt_dir: Path) -> Path | None:
-    """The newest of ``last.ckpt`` and a SLURM preemption's ``hpc_ckpt_*.ckpt`` in a domain folder."""
-    found = [p for p in [ckpt_dir / "last.ckpt", *ckpt_dir.glob("hpc_ckpt_*.ckpt")] if p.exists()]
-    return max(found, key=lambda p: p.stat().st_mtime_ns) if found else None
-
-
 @dataclass
 class _State:
     """Everything a protocol run carries from one domain to the next (and into its checkpoint)."""
@@ -330,19 +325,26 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     expansion = BatchExpansion(dm.sampler, start=cfg.batch.start, rate=cfg.batch.rate, limit=cfg.batch.limit,
                                threshold=cfg.batch.threshold)
     ckpt_dir = run_dir / "domains" / f"{t}_{names[t]}"
-    checkpoint = L.pytorch.callbacks.ModelCheckpoint(
-        dirpath=ckpt_dir, save_last=True, save_top_k=0, every_n_epochs=1,
-        every_n_train_steps=cfg.checkpoint.every_n_train_steps,
+    steps = cfg.checkpoint.every_n_train_steps
+    # last.ckpt every `steps` steps (and at each epoch end, which Lightning always does for save_last),
+    # or once per epoch; Lightning refuses both intervals on one callback.
+    checkpoint = DomainCheckpoint(
+        dirpath=ckpt_dir, save_last=True, save_top_k=0, every_n_epochs=None if steps else 1,
+        every_n_train_steps=steps,
     )
     callbacks = [expansion, CheckpointOnSigterm(), checkpoint]
+    if os.environ.get("KDFPLUS_FAULT"):
+        callbacks.append(FaultPoints())
     if os.environ.get("KDFPLUS_FAULT_KILL_AT_STEP"):
         callbacks.append(FaultInjection(int(os.environ["KDFPLUS_FAULT_KILL_AT_STEP"]),
                                         os.environ.get("KDFPLUS_FAULT_SIGNAL", "KILL")))
+    # Checkpoints are written atomically with a checksum and a previous copy (kdfplus_pl/checkpoints.py).
+    plugins = [AtomicCheckpointIO(), *requeue_plugins().get("plugins", [])]
     trainer = instantiate(
         cfg.trainer, callbacks=callbacks, logger=False,
-        default_root_dir=str(ckpt_dir), reload_dataloaders_every_n_epochs=1, **requeue_plugins(),
+        default_root_dir=str(ckpt_dir), reload_dataloaders_every_n_epochs=1, plugins=plugins,
     )
-    resume_from = None if trainer.fast_dev_run else _resume_checkpoint(ckpt_dir)
+    resume_from = None if trainer.fast_dev_run else resume_checkpoint(ckpt_dir)
     trainer.fit(module, datamodule=dm, ckpt_path=str(resume_from) if resume_from else None)
     if trainer.interrupted:
         raise KeyboardInterrupt("training interrupted; rerun the same command to resume")

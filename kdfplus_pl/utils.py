@@ -9,6 +9,8 @@ from typing import Any
 
 import torch
 
+from kdfplus_pl.faults import fault_point
+
 
 def _atomic(path: Path, write) -> None:
     path = Path(path)
@@ -19,6 +21,7 @@ def _atomic(path: Path, write) -> None:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        fault_point("checkpoint_write")
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

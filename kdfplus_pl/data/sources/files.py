@@ -29,6 +29,7 @@ import numpy as np
 from kdfplus_pl.data.preprocess import PreprocessConfig, normalise_unit, preprocess_scan
 from kdfplus_pl.data.scans import READERS
 from kdfplus_pl.errors import DataError
+from kdfplus_pl.faults import fault_point
 
 log = logging.getLogger(__name__)
 
@@ -137,6 +138,7 @@ def preprocess_files(
         if paths[k] is not None:
             save_chunk(paths[k], arr)
         bar.update(len(arr))
+        fault_point("prepare_chunk")
 
     n_workers = default_workers(len(todo) * CHUNK) if workers is None else max(int(workers), 1)
     done: set[int] = set()

@@ -40,6 +40,7 @@ import numpy as np
 
 from kdfplus_pl.data.sources.files import load_chunk, save_chunk
 from kdfplus_pl.errors import ConfigError
+from kdfplus_pl.faults import fault_point
 from kdfplus_pl.sim.sensors import SENSORS, SensorSpec, pushbroom_submap, spinning_scan
 from kdfplus_pl.sim.worlds import LAYOUTS, World, make_world
 
@@ -213,6 +214,7 @@ class SyntheticSource:
             clouds[t * n_scan + np.asarray(idx)] = out
             if save and cache[k] is not None:
                 save_chunk(cache[k], out)
+                fault_point("prepare_chunk")
             done.add(k)
             bar.update(len(idx))
 

@@ -1,0 +1,127 @@
+"""Checkpoints that survive a kill at any moment, and a resume that never trusts a damaged one.
+
+:class:`AtomicCheckpointIO` is the Lightning checkpoint plugin of every domain's trainer. Each
+save serialises to memory, writes ``<name>.tmp``, fsyncs it, keeps the previous file as
+``<name>.prev`` (with its checksum), writes the new sha256 beside it (``<name>.sha256``) and
+renames the temp file into place. A kill leaves either the old or the new checkpoint whole,
+plus a ``.prev`` to fall back on.
+
+:func:`resume_checkpoint` picks the newest candidate (``last.ckpt``, SLURM's ``hpc_ckpt_*.ckpt``
+and their ``.prev``) whose bytes match its recorded sha256 and which loads with
+``torch.load(weights_only=True)``; a damaged one is renamed ``*.corrupt`` and the user is told
+which one is used instead.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+from kdfplus_pl.faults import fault_point
+
+log = logging.getLogger(__name__)
+
+
+def _sidecar(path: Path) -> Path:
+    return path.with_name(path.name + ".sha256")
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """TorchCheckpointIO with temp-file + fsync + rename writes, a checksum and one previous copy."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any | None = None) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        buf = io.BytesIO()
+        torch.save(checkpoint, buf)
+        data = buf.getvalue()
+        tmp = path.with_name(path.name + ".tmp")
+        _write_synced(tmp, data)
+        fault_point("checkpoint_write")  # the new file is complete but not in place yet
+        if path.exists():
+            prev = path.with_name(path.name + ".prev")
+            if _sidecar(path).exists():
+                os.replace(_sidecar(path), _sidecar(prev))
+            os.replace(path, prev)
+        _write_synced(_sidecar(path).with_suffix(".sha256.tmp"), hashlib.sha256(data).hexdigest().encode())
+        os.replace(_sidecar(path).with_suffix(".sha256.tmp"), _sidecar(path))
+        os.replace(tmp, path)
+
+    def remove_checkpoint(self, path) -> None:
+        super().remove_checkpoint(path)
+        for extra in (_sidecar(Path(path)),):
+            if extra.exists():
+                extra.unlink()
+
+
+def check_checkpoint(path: Path) -> str | None:
+    """None if ``path`` matches its recorded sha256 (when it has one) and loads weights-only; else why not."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        return f"unreadable ({exc})"
+    side = _sidecar(path)
+    if side.exists():
+        want = side.read_text().strip()
+        if hashlib.sha256(data).hexdigest() != want:
+            return "its sha256 does not match the one recorded when it was written (truncated or corrupted on disk)"
+    try:
+        torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:  # any load failure means the file cannot be resumed from
+        return f"it does not load ({type(exc).__name__}: {str(exc)[:120]})"
+    return None
+
+
+def resume_checkpoint(ckpt_dir: Path) -> Path | None:
+    """The newest good checkpoint of a domain folder, or None; damaged ones are set aside, with a message."""
+    names = ["last.ckpt", *sorted(p.name for p in Path(ckpt_dir).glob("hpc_ckpt_*.ckpt"))]
+    found = [Path(ckpt_dir) / n for n in names] + [Path(ckpt_dir) / f"{n}.prev" for n in names]
+    found = sorted((p for p in found if p.exists()), key=lambda p: p.stat().st_mtime_ns, reverse=True)
+    rejected = []
+    for p in found:
+        why = check_checkpoint(p)
+        if why is None:
+            if rejected:
+                msg = (f"checkpoint {rejected[-1][0]} is damaged: {rejected[-1][1]}; it was moved to "
+                       f"{rejected[-1][0].name}.corrupt and the run resumes from {p} instead")
+                log.warning(msg)
+                print(f"[kdfplus] warning: {msg}", flush=True)
+            return p
+        rejected.append((p, why))
+        os.replace(p, p.with_name(p.name + ".corrupt"))
+    if rejected:
+        msg = (f"no usable checkpoint in {ckpt_dir} ({'; '.join(f'{p.name}: {w}' for p, w in rejected)}); "
+               "this domain restarts from its beginning")
+        log.warning(msg)
+        print(f"[kdfplus] warning: {msg}", flush=True)
+    return None
+
+
+class DomainCheckpoint(ModelCheckpoint):
+    """``last.ckpt`` every n training steps and at each epoch end, never on an epoch's last batch.
+
+    A step checkpoint taken on the last batch is written before the epoch-end hooks (the batch
+    growth decision, the LR schedule) have run; Lightning 2.6 resumes such a checkpoint as a
+    finished epoch and starts the next one with the old batch count, so the rerun drifts from
+    an uninterrupted one (found by tests/test_faults.py). The epoch-end checkpoint covers that step.
+    """
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if batch_idx + 1 >= trainer.num_training_batches:
+            return
+        super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)

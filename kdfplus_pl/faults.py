@@ -1,0 +1,59 @@
+"""Deterministic fault injection: kill this process at the n-th time it passes a named point.
+
+``KDFPLUS_FAULT=<point>:<n>[:<SIGNAL>]`` (default signal KILL) makes :func:`fault_point` send
+the signal the n-th time (1-based) the process reaches ``point``. The points:
+
+=====================  =================================================================
+``prepare_chunk``      after a chunk of scans is prepared and saved (data preparation)
+``train_step``         after a training batch (the step counts within the process)
+``evaluate``           in the middle of embedding a domain's evaluation clouds
+``memory_update``      after the memory selected a domain's pairs, before they are stored
+``checkpoint_write``   while a checkpoint is being written (temp file complete, not yet renamed)
+=====================  =================================================================
+
+The reliability tests (``tests/test_faults.py``) and ``tools/kill_resume.py`` use it to kill a
+run at chosen moments and check that the rerun ends with the same numbers. Unset, it costs one
+dictionary lookup.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+
+POINTS = ("prepare_chunk", "train_step", "evaluate", "memory_update", "checkpoint_write")
+_counts: dict[str, int] = {}
+
+
+def _spec() -> tuple[str, int, int] | None:
+    raw = os.environ.get("KDFPLUS_FAULT")
+    if not raw:
+        return None
+    parts = raw.split(":")
+    if len(parts) not in (2, 3) or parts[0] not in POINTS or not parts[1].isdigit():
+        raise ValueError(f"KDFPLUS_FAULT={raw!r}: use <point>:<n>[:<SIGNAL>] with point one of {POINTS}")
+    signum = getattr(signal, f"SIG{parts[2].upper()}") if len(parts) == 3 else signal.SIGKILL
+    return parts[0], int(parts[1]), signum
+
+
+def fault_point(name: str) -> None:
+    """Count one pass through ``name``; send the configured signal on the configured pass.
+
+    ``KDFPLUS_FAULT_TRACE=1`` prints every pass (``fault point <name> <n>``) to stderr, to choose points."""
+    spec = _spec()
+    if os.environ.get("KDFPLUS_FAULT_TRACE"):
+        _counts[name] = _counts.get(name, 0) + 1
+        import sys
+        import traceback
+
+        where = traceback.extract_stack(limit=3)[0]
+        print(f"fault point {name} {_counts[name]} ({where.filename.rsplit('/', 1)[-1]}:{where.lineno})",
+              file=sys.stderr, flush=True)
+        if spec is not None and spec[0] == name and _counts[name] == spec[1]:
+            os.kill(os.getpid(), spec[2])
+        return
+    if spec is None or spec[0] != name:
+        return
+    _counts[name] = _counts.get(name, 0) + 1
+    if _counts[name] == spec[1]:
+        os.kill(os.getpid(), spec[2])
