@@ -32,6 +32,7 @@ data:
 
 loss:
   margin: 0.2                               # batch-hard triplet margin (InCloud, MinkLoc3D)
+  max_nonfinite_steps: 10                   # NaN/inf losses: steps skipped in a row before the run stops
 
 optim:
   lr: 1.0e-4                                # paper; the InCloud code used 1e-3 (docs/choices.md)

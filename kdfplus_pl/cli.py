@@ -41,6 +41,7 @@ def _guarded(fn):
         # Lightning's per-Trainer banners (GPU available, tips) repeat for every domain: keep warnings only.
         warnings.filterwarnings("ignore", message=".*LeafSpec.*")  # lightning 2.6 on torch 2.13, harmless
         warnings.filterwarnings("ignore", message="Found .* module.* in eval mode")  # the frozen teacher, on purpose
+        warnings.filterwarnings("ignore", message=".*training_step. returned .None.")  # a skipped NaN step, counted
         for name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda"):
             logging.getLogger(name).setLevel(logging.WARNING)
         from lightning.pytorch.utilities.exceptions import SIGTERMException

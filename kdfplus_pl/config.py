@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
 from kdfplus_pl.errors import ConfigError
+
+
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 
 
 def domain_configs(cfg: DictConfig) -> list[dict[str, Any]]:
@@ -58,3 +62,9 @@ def validate_config(cfg: DictConfig) -> None:
            f"checkpoint.every_n_train_steps={steps!r} must be null (one checkpoint per epoch) or an integer >= 1.")
     names = [d["name"] for d in domain_configs(cfg)]
     _check(len(set(names)) == len(names), f"protocol.domains has repeated names {names}; each domain needs its own name.")
+    # Names become folder names (stores, run folders): nothing that could point outside them.
+    for key, value in [*((f"protocol.domains.{n}.name", n) for n in names),
+                       ("method.name", cfg.method.name), ("backbone.name", cfg.backbone.name)]:
+        _check(isinstance(value, str) and SAFE_NAME.fullmatch(value) is not None,
+               f"{key}={value!r} is not a safe name: it names folders, so use letters, digits, '_', '-' and '.' "
+               "only, starting with a letter or digit (no '/' or '..').")

@@ -22,6 +22,14 @@ class ConfigError(KdfError):
     the value, the allowed range and the fix."""
 
 
+class TrainingDiverged(KdfError):
+    """The loss kept coming out NaN or infinite; the message names the loss term(s) and the fix."""
+
+
+class RunInUse(KdfError):
+    """Another process holds the run folder's lock."""
+
+
 def build_registered(registry: dict, name, kwargs: dict, where: str):
     """``registry[name](**kwargs)``, with a ConfigError naming ``where`` for an unknown name or bad keys."""
     if name not in registry:

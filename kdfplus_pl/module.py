@@ -44,6 +44,7 @@ class ContinualLPRModule(L.LightningModule):
         seed: int = 0,
         method: Method | None = None,
         log_every_n_steps: int = 10,
+        max_nonfinite_steps: int = 10,
     ):
         super().__init__()
         self.backbone = backbone
@@ -65,6 +66,9 @@ class ContinualLPRModule(L.LightningModule):
         self.head_lr_scale = float(head.get("lr_scale", 0.5)) if head else 1.0
         self.teacher: nn.Module | None = None
         self.log_every_n_steps = int(log_every_n_steps)
+        self.max_nonfinite_steps = int(max_nonfinite_steps)
+        self.nonfinite_steps = self.nonfinite_streak = 0
+        self.nonfinite_terms: set[str] = set()
         # Set by the protocol before each domain.
         self.domain_id = 0
         self.step_offset = 0
@@ -165,6 +169,8 @@ class ContinualLPRModule(L.LightningModule):
         # A part may replace the plain sum by its own combination (MICL: uncertainty weighting); at most one.
         combiners = [p for p in self.parts if p.combines_terms]
         total = combiners[0].combine(terms) if combiners else torch.stack(list(terms.values())).sum()
+        if self._skip_nonfinite(total, terms):
+            return None  # Lightning then skips this batch's backward pass and optimizer step
         stats = {
             "loss/total": total.detach(),
             **{f"loss/{k}": v.detach() for k, v in terms.items()},
@@ -181,6 +187,34 @@ class ContinualLPRModule(L.LightningModule):
         if self.protocol_loggers and self.global_step % self.log_every_n_steps == 0 and not self.trainer.fast_dev_run:
             self.log_protocol({k: float(v) for k, v in stats.items()} | {"lr": self.optimizers().param_groups[0]["lr"]})
         return {"loss": total, "num_triplets": pr.num_triplets, "num_nonzero": pr.num_nonzero}
+
+    def _skip_nonfinite(self, total: torch.Tensor, terms: dict[str, torch.Tensor]) -> bool:
+        """A NaN / infinite loss: skip the step and count it; after ``max_nonfinite_steps`` in a row, stop
+        with a message naming the term(s). Under DDP every rank skips together (else the all-reduce hangs)."""
+        bad = ~torch.isfinite(total.detach())
+        trainer = self._trainer
+        if trainer is not None and trainer.world_size > 1:
+            bad = trainer.strategy.reduce(bad.float(), reduce_op="max") > 0
+        if not bool(bad):
+            self.nonfinite_streak = 0
+            return False
+        self.nonfinite_steps += 1
+        self.nonfinite_streak += 1
+        culprits = [k for k, v in terms.items() if not bool(torch.isfinite(v.detach()).all())] or ["total"]
+        self.nonfinite_terms.update(culprits)
+        import logging
+
+        logging.getLogger(__name__).warning("step %d: non-finite loss (%s); step skipped (%d so far)",
+                                            int(self.global_step), ", ".join(culprits), self.nonfinite_steps)
+        if self.nonfinite_streak >= self.max_nonfinite_steps:
+            from kdfplus_pl.errors import TrainingDiverged
+
+            raise TrainingDiverged(
+                f"the loss was NaN or infinite for {self.nonfinite_streak} steps in a row (domain {self.domain_id}, "
+                f"step {int(self.global_step)}); non-finite term(s): {', '.join(sorted(self.nonfinite_terms))}. "
+                "Fix: lower optim.lr or the weight of that term (method.*), check the data for degenerate clouds; "
+                "loss.max_nonfinite_steps sets how many skipped steps in a row are tolerated.")
+        return True
 
     @torch.no_grad()
     def predict_losses(self, loader) -> torch.Tensor:

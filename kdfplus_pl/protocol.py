@@ -45,13 +45,16 @@ from kdfplus_pl.loggers import finish_loggers, log_config, log_recall_matrix
 from kdfplus_pl.metrics import multi_session_recall, single_session_recall
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, write_results_json
+from kdfplus_pl.run_guard import RunLock, check_config_unchanged, check_writable, checkpoint_bytes
 from kdfplus_pl.utils import atomic_torch_save, atomic_write_text
 
 log = logging.getLogger("kdfplus_pl")
 
 # Keys that do not change a run's numbers; they are left out of the run-directory hash
 # so that, e.g., a rerun without `protocol.stop_after` resumes the same run.
-NON_RESULT_KEYS = ("output", "logger", "sweep", "protocol.stop_after", "data.num_workers", "data.root", "trainer.enable_progress_bar", "eval.batch_size", "log_every_n_steps")
+NON_RESULT_KEYS = ("output", "logger", "sweep", "protocol.stop_after", "data.num_workers", "data.root",
+                   "trainer.enable_progress_bar", "eval.batch_size", "log_every_n_steps", "checkpoint",
+                   "loss.max_nonfinite_steps")
 
 
 def _drop(d: dict, dotted: str) -> None:
@@ -140,6 +143,7 @@ def build_module(cfg: DictConfig) -> ContinualLPRModule:
         seed=cfg.seed,
         method=method,
         log_every_n_steps=cfg.log_every_n_steps,
+        max_nonfinite_steps=cfg.loss.get("max_nonfinite_steps", 10),
     )
 
 
@@ -212,6 +216,7 @@ class _State:
     # Recall@1 of each evaluation set of domains that have several (In-house's regions, MulRan's
     # sequences): {step: {domain: {set: R@1}}}
     per_group: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+    nonfinite_steps: int = 0  # training steps skipped for a NaN / infinite loss
 
     def checkpoint(self, module: ContinualLPRModule, buffer: MemoryBuffer | None) -> dict[str, Any]:
         return {
@@ -225,6 +230,7 @@ class _State:
             "batch_history": self.batch_history,
             "untrained_recall_at_1": self.untrained,
             "per_group": self.per_group,
+            "nonfinite_steps": self.nonfinite_steps,
         }
 
     def restore(self, ckpt: dict[str, Any], module: ContinualLPRModule, buffer: MemoryBuffer | None) -> None:
@@ -239,6 +245,7 @@ class _State:
         self.batch_history = ckpt.get("batch_history", {})
         self.untrained = ckpt.get("untrained_recall_at_1")
         self.per_group = ckpt.get("per_group", {})
+        self.nonfinite_steps = int(ckpt.get("nonfinite_steps", 0))
 
 
 def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> dict[str, Any]:
@@ -250,12 +257,25 @@ def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> 
     t_start = time.perf_counter()
     validate_config(cfg)
     domains = domain_configs(cfg)
+    run_dir = resolve_run_dir(cfg)
+    check_writable(run_dir, checkpoint_bytes(0, False))  # a read-only or full disk fails here, not mid-run
+    # A second run on this folder refuses to start. Only the launching process (rank 0) locks: the
+    # other DDP ranks of the same run share the folder on purpose.
+    rank = int(os.environ.get("RANK", os.environ.get("SLURM_PROCID", os.environ.get("LOCAL_RANK", "0"))))
+    lock = RunLock(run_dir).acquire() if rank == 0 else None
+    try:
+        return _run_locked(cfg, run_dir, domains, on_step, t_start)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_start: float) -> dict[str, Any]:
     names = [d["name"] for d in domains]
     T = len(domains)
-    run_dir = resolve_run_dir(cfg)
-    run_dir.mkdir(parents=True, exist_ok=True)
     progress_bar = bool(cfg.trainer.get("enable_progress_bar", True))
     log.info("run directory: %s", run_dir)
+    check_config_unchanged(run_dir, OmegaConf.to_container(cfg, resolve=True), NON_RESULT_KEYS)
     atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
     # All stores first: a bad folder or an empty domain fails before any training.
@@ -268,6 +288,7 @@ def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> 
     # The initial weights come from the seed alone, whatever ran before in this process.
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = build_module(cfg)
+    check_writable(run_dir, checkpoint_bytes(sum(p.numel() for p in module.parameters()), module.method.needs_teacher))
     buffer = MemoryBuffer(module.method.num_pairs) if module.method.uses_memory else None
     state = _State(names=names, R=[[None] * T for _ in range(T)], R1pct=[[None] * T for _ in range(T)])
     completed = _progress(run_dir)["completed"]
@@ -349,6 +370,8 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     if trainer.interrupted:
         raise KeyboardInterrupt("training interrupted; rerun the same command to resume")
     state.step_offset += int(trainer.global_step)
+    state.nonfinite_steps += module.nonfinite_steps
+    module.nonfinite_steps = 0
 
     # The boundary, in this order: fusion (a part's on_domain_end) → evaluate → memory update.
     for part in module.parts:
@@ -406,7 +429,7 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
         extra={"batch_size_history": state.batch_history, "run_dir": str(run_dir),
                "untrained_recall_at_1": state.untrained, "wall_time_s": time.perf_counter() - t_start,
                "completed_steps": k, "protocol_domains": names,
-               "recall_at_1_per_group": state.per_group},
+               "recall_at_1_per_group": state.per_group, "nonfinite_steps_skipped": state.nonfinite_steps},
     )
     heatmap = plot_recall_heatmap(names[:k], R, run_dir / "recall_matrix.png",
                                   title=f"{method} / {cfg.backbone.name}: Recall@1")
