@@ -176,6 +176,9 @@ def _check_memory_fits(cfg: DictConfig, stores: list[DomainStore]) -> None:
     if not mem:
         return
     num_pairs, T = int(mem.num_pairs), len(stores)
+    if num_pairs < 1:
+        raise ConfigError(f"method.memory.num_pairs={num_pairs} must be >= 1 (paper: 256 pairs = 512 clouds): "
+                          f"method '{cfg.method.name}' replays a memory. Use method=finetune for none.")
     if num_pairs < T:
         raise ConfigError(f"method.memory.num_pairs={num_pairs} is smaller than the number of domains ({T}): "
                           "every domain needs at least one pair. Paper: 256 pairs (512 clouds).")

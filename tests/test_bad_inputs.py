@@ -1,0 +1,69 @@
+"""More bad inputs, each with the message a user reads (the rest live beside their modules'
+tests: test_config.py, test_scans.py, test_preprocess.py, test_store.py, test_real_sources.py,
+test_reliability.py; docs/reliability.md lists them all)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from kdfplus_pl.data.store import DomainStore, Thresholds
+from kdfplus_pl.errors import ConfigError, DataError
+from kdfplus_pl.protocol import run
+
+
+@pytest.mark.parametrize("override,match", [
+    ("method=kdf_plus method.memory.num_pairs=0", r"memory.num_pairs=0 must be >= 1 \(paper: 256 pairs"),
+    ("method=kdf_plus method.memory.num_pairs=100000", r"memory share is \d+ pairs\. Fix: lower method.memory.num_pairs"),
+    ("method=kdf_plus method.memory.num_pairs=2", r"num_pairs=2 is smaller than the number of domains \(4\)"),
+    ("checkpoint.every_n_train_steps=0", r"checkpoint.every_n_train_steps=0 must be null .* or an integer >= 1"),
+    ("data.preprocess.num_points=0", r"preprocess.num_points=0 is invalid: allowed an integer >= 1"),
+    ("protocol.mode=joint method=kdf_plus", r"protocol.mode=joint .* use method=finetune"),
+])
+def test_bad_settings_fail_before_training(compose_cfg, tiny_stores, tmp_path, override, match):
+    with pytest.raises(ConfigError, match=match):
+        run(compose_cfg(f"output.root={tmp_path}", *override.split()))
+    assert not list(tmp_path.rglob("*.ckpt"))
+
+
+def _toy(tmp_path, **kw):
+    n = 40
+    pos = np.stack([np.arange(n) % 20 * 4.0, np.zeros(n)], 1)
+    args = dict(name="toy", clouds=np.zeros((n, 8, 3), np.float32), positions=pos, runs=np.repeat([0, 1], 20),
+                timestamps=np.arange(n, dtype=float), train_mask=np.ones(n, bool), eval_mask=np.ones(n, bool),
+                query_mask=np.ones(n, bool), thresholds=Thresholds(10, 20, 10), source={}, preprocess={},
+                fingerprint="f")
+    args.update(kw)
+    return DomainStore.write(tmp_path / "toy", **args)
+
+
+def test_empty_evaluation_set_is_named(tmp_path):
+    with pytest.raises(DataError, match=r"evaluation set 'all' is empty\. Fix: check the test runs"):
+        _toy(tmp_path, eval_mask=np.zeros(40, bool))
+    assert not (tmp_path / "toy").exists()  # nothing that looks like a store is left
+
+
+def test_query_set_without_true_matches_is_named(tmp_path):
+    with pytest.raises(DataError, match=r"no query has a true match"):
+        _toy(tmp_path, evaluation={"kind": "single_session", "exclusion_s": 1e6})
+
+
+def test_domain_without_training_clouds_is_named(tmp_path):
+    with pytest.raises(DataError, match=r"has no training clouds\. Fix: check the source folder and the test regions"):
+        _toy(tmp_path, train_mask=np.zeros(40, bool))
+
+
+def test_store_of_an_older_format_says_to_rebuild(tmp_path):
+    store = _toy(tmp_path)
+    manifest = json.loads((store.root / "manifest.json").read_text())
+    manifest["format_version"] = 1
+    (store.root / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match=r"format version 1, this package reads version 2\. Fix: delete .* prepare"):
+        DomainStore.open(store.root)
+
+
+def test_unknown_evaluation_protocol_is_named(tmp_path):
+    with pytest.raises(DataError, match=r"evaluation kind 'cross' is not one of"):
+        _toy(tmp_path, evaluation={"kind": "cross"})
