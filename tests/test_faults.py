@@ -94,3 +94,22 @@ def test_sigkill_during_preparation_resumes_the_store(tiny_stores, compose_cfg, 
         assert names.index(store.name) >= 0
         assert np.array_equal(np.load(again / "clouds.npy"), np.asarray(store.clouds))
     assert not list(fresh.glob("*.partial"))
+
+
+def test_killed_then_checkpoint_corrupted_resumes_from_the_previous_one(reference, data_root, tmp_path):
+    run_dir = tmp_path / "run"
+    first = subprocess.run(_cmd(data_root, run_dir), env=_env(KDFPLUS_FAULT="train_step:7"), capture_output=True,
+                           text=True, timeout=600)
+    assert first.returncode == -9
+    (last,) = run_dir.glob("domains/*/last.ckpt")
+    assert last.with_name("last.ckpt.prev").exists()
+    data = bytearray(last.read_bytes())
+    data[len(data) // 3] ^= 0x55  # bit rot in the newest checkpoint
+    last.write_bytes(bytes(data))
+    second = subprocess.run(_cmd(data_root, run_dir), env=_env(), capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "last.ckpt is damaged: its sha256 does not match" in second.stdout
+    assert last.with_name("last.ckpt.corrupt").exists()
+    res = json.loads((run_dir / "results.json").read_text())
+    ref, ref_memory = reference
+    assert res["recall_at_1"] == ref["recall_at_1"] and _same(_memory(run_dir), ref_memory)
