@@ -69,6 +69,30 @@ class AtomicCheckpointIO(TorchCheckpointIO):
                 extra.unlink()
 
 
+def save_checked(obj: Any, path: Path) -> None:
+    """``torch.save`` atomically (temp, fsync, rename) with a sha256 beside the file (protocol checkpoints)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    data = buf.getvalue()
+    tmp = path.with_name(path.name + ".tmp")
+    _write_synced(tmp, data)
+    fault_point("checkpoint_write")
+    side_tmp = path.with_name(path.name + ".sha256.tmp")
+    _write_synced(side_tmp, hashlib.sha256(data).hexdigest().encode())
+    os.replace(side_tmp, _sidecar(path))
+    os.replace(tmp, path)
+
+
+def load_checked(path: Path) -> Any:
+    """The object saved by :func:`save_checked`; raises ValueError saying why if the file is damaged."""
+    why = check_checkpoint(Path(path))
+    if why is not None:
+        raise ValueError(why)
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
 def check_checkpoint(path: Path) -> str | None:
     """None if ``path`` matches its recorded sha256 (when it has one) and loads weights-only; else why not."""
     try:

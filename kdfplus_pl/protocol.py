@@ -31,7 +31,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from kdfplus_pl.callbacks import BatchExpansion, CheckpointOnSigterm, FaultInjection, FaultPoints, MemoryUpdate
-from kdfplus_pl.checkpoints import AtomicCheckpointIO, DomainCheckpoint, resume_checkpoint
+from kdfplus_pl.checkpoints import AtomicCheckpointIO, DomainCheckpoint, load_checked, resume_checkpoint, save_checked
 from kdfplus_pl.config import domain_configs, is_joint, validate_config
 from kdfplus_pl.data.datamodule import DomainDataModule
 from kdfplus_pl.data.prepare import prepare_domain
@@ -46,7 +46,7 @@ from kdfplus_pl.metrics import multi_session_recall, single_session_recall
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, write_results_json
 from kdfplus_pl.run_guard import RunLock, check_config_unchanged, check_writable, checkpoint_bytes
-from kdfplus_pl.utils import atomic_torch_save, atomic_write_text
+from kdfplus_pl.utils import atomic_write_text
 
 log = logging.getLogger("kdfplus_pl")
 
@@ -165,9 +165,33 @@ def _progress(run_dir: Path) -> dict[str, Any]:
     return {"completed": -1}
 
 
-def _load_protocol_checkpoint(path: Path) -> dict[str, Any]:
-    # weights_only: a protocol checkpoint holds tensors and plain containers only, never pickled objects.
-    return torch.load(path, map_location="cpu", weights_only=True)
+def _restore_point(run_dir: Path) -> tuple[int, dict[str, Any] | None]:
+    """The last finished step whose protocol checkpoint is intact, and that checkpoint.
+
+    A damaged ``step_<t>.pt`` (its sha256 or a weights-only load fails) is moved to ``*.corrupt``, the
+    user is told, and the step before is used: the rerun then redoes step t from its domain
+    checkpoints, to the same numbers. An unreadable progress.json falls back to the checkpoints present.
+    """
+    try:
+        completed = int(_progress(run_dir)["completed"])
+    except (OSError, ValueError, KeyError, TypeError):
+        found = [int(p.stem.split("_")[1]) for p in (run_dir / "protocol").glob("step_*.pt")]
+        completed = max(found, default=-1)
+        print(f"[kdfplus] warning: {run_dir / 'progress.json'} is unreadable; resuming from the protocol "
+              f"checkpoints present (last: step {completed + 1})", flush=True)
+    for t in range(completed, -1, -1):
+        path = run_dir / "protocol" / f"step_{t}.pt"
+        try:
+            return t, load_checked(path)
+        except (ValueError, OSError) as exc:
+            if path.exists():
+                os.replace(path, path.with_name(path.name + ".corrupt"))
+            msg = (f"protocol checkpoint {path} is damaged or missing ({exc}); it was set aside as "
+                   f"{path.name}.corrupt; " + (f"trying step_{t - 1}.pt (step {t + 1} is then redone from its "
+                                               "domain checkpoints)" if t else "the protocol starts from the beginning"))
+            log.warning(msg)
+            print(f"[kdfplus] warning: {msg}", flush=True)
+    return -1, None
 
 
 def _check_memory_fits(cfg: DictConfig, stores: list[DomainStore]) -> None:
@@ -294,9 +318,9 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
     check_writable(run_dir, checkpoint_bytes(sum(p.numel() for p in module.parameters()), module.method.needs_teacher))
     buffer = MemoryBuffer(module.method.num_pairs) if module.method.uses_memory else None
     state = _State(names=names, R=[[None] * T for _ in range(T)], R1pct=[[None] * T for _ in range(T)])
-    completed = _progress(run_dir)["completed"]
+    completed, ckpt = _restore_point(run_dir)
     if completed >= 0:
-        state.restore(_load_protocol_checkpoint(run_dir / "protocol" / f"step_{completed}.pt"), module, buffer)
+        state.restore(ckpt, module, buffer)
         print(f"[kdfplus] resuming after step {completed + 1}/{T} ({names[completed]}) from {run_dir}", flush=True)
     elif cfg.eval.untrained:
         # The initial network's scores: the floor that training must lift (docs/choices.md).
@@ -408,7 +432,7 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
               + " pairs", flush=True)
 
     state.done = t
-    atomic_torch_save(state.checkpoint(module, buffer), run_dir / "protocol" / f"step_{t}.pt")
+    save_checked(state.checkpoint(module, buffer), run_dir / "protocol" / f"step_{t}.pt")
     atomic_write_text(run_dir / "progress.json", json.dumps({"completed": t, "domains": names}))
 
 

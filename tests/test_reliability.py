@@ -109,3 +109,26 @@ def test_damaged_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
 def test_names_that_would_escape_their_folders_are_refused(compose_cfg, tmp_path, override, key):
     with pytest.raises(ConfigError, match=rf"{key}.* is not a safe name"):
         run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}", override))
+
+
+def test_damaged_protocol_checkpoint_redoes_that_step_to_the_same_numbers(compose_cfg, tiny_stores, tmp_path, capsys):
+    over = ["protocol.stop_after=2", "eval.untrained=false", "logger=none", f"output.run_dir={tmp_path / 'run'}"]
+    first = run(compose_cfg(*over))
+    step = tmp_path / "run" / "protocol" / "step_1.pt"
+    data = bytearray(step.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    step.write_bytes(bytes(data))
+    again = run(compose_cfg(*over))
+    out = capsys.readouterr().out
+    assert "protocol checkpoint" in out and "step_1.pt is damaged" in out and "trying step_0.pt" in out
+    assert step.with_name("step_1.pt.corrupt").exists() and step.exists()  # rewritten by the redo
+    assert again["recall_at_1"] == first["recall_at_1"]
+
+
+def test_too_few_points_for_a_backbone(compose_cfg, tmp_path):
+    with pytest.raises(ConfigError, match=r"num_points=8: a backbone needs at least 16 points"):
+        run(compose_cfg(f"output.run_dir={tmp_path / 'run'}", "data.preprocess.num_points=8"))
+    with pytest.warns(UserWarning, match="backbone=minkloc3d with data.preprocess.num_points=256"):
+        from kdfplus_pl.config import validate_config
+
+        validate_config(compose_cfg("backbone=minkloc3d"))
