@@ -54,12 +54,28 @@ class LegacyTuple:
         self.__dict__.update(state)
 
 
-_NUMPY = {("numpy", "ndarray"), ("numpy", "dtype")}
-for _mod in ("numpy.core.multiarray", "numpy._core.multiarray"):
-    _NUMPY |= {(_mod, "_reconstruct"), (_mod, "scalar")}
-_PLAIN = {("builtins", n) for n in ("object", "set", "frozenset", "complex", "bytearray", "slice", "range")}
-_PLAIN |= {("__builtin__", "object"), ("collections", "OrderedDict"), ("copyreg", "_reconstructor"),
-           ("copy_reg", "_reconstructor")}
+def _allowed() -> dict[tuple[str, str], Any]:
+    """(module, name) -> object for every global a plain-data pickle may name."""
+    import builtins
+    import collections
+    import copyreg
+
+    multiarray = np._core.multiarray if hasattr(np, "_core") else np.core.multiarray
+    table: dict[tuple[str, str], Any] = {("numpy", "ndarray"): np.ndarray, ("numpy", "dtype"): np.dtype}
+    for mod in ("numpy.core.multiarray", "numpy._core.multiarray"):  # numpy 1.x and 2.x pickles
+        table[(mod, "_reconstruct")] = multiarray._reconstruct
+        table[(mod, "scalar")] = multiarray.scalar
+    for name in ("object", "set", "frozenset", "complex", "bytearray", "slice", "range"):
+        table[("builtins", name)] = getattr(builtins, name)
+    table[("__builtin__", "object")] = object
+    table[("collections", "OrderedDict")] = collections.OrderedDict
+    # copyreg._reconstructor(cls, base, state) only calls base.__new__, and cls / base go through
+    # find_class like everything else.
+    table[("copyreg", "_reconstructor")] = table[("copy_reg", "_reconstructor")] = copyreg._reconstructor
+    return table
+
+
+_ALLOWED = _allowed()
 
 
 class RestrictedUnpickler(pickle.Unpickler):
@@ -72,18 +88,8 @@ class RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str):
         if name == "TrainingTuple":
             return LegacyTuple
-        if (module, name) in _NUMPY:
-            import numpy
-
-            target = numpy if module == "numpy" else getattr(numpy, "_core", None) or numpy.core
-            return getattr(target.multiarray if module != "numpy" else target, name)
-        if (module, name) in _PLAIN:
-            import builtins
-            import collections
-            import copyreg
-
-            return {"object": object, "OrderedDict": collections.OrderedDict,
-                    "_reconstructor": copyreg._reconstructor}.get(name) or getattr(builtins, name)
+        if (module, name) in _ALLOWED:
+            return _ALLOWED[(module, name)]
         raise DataError(
             f"pickle {self.source} refers to {module}.{name}, which is not plain data; it was not loaded, since a "
             "pickle can run code when it is loaded. Fix: regenerate the file with the InCloud / MinkLoc3D scripts, "
@@ -144,7 +150,7 @@ class LegacyPickleSource:
         return None
 
     def _path(self, rel: str) -> str:
-        if os.path.isabs(rel) and os.path.exists(rel) or not self.dataset_root:
+        if (os.path.isabs(rel) and os.path.exists(rel)) or not self.dataset_root:
             return rel
         return str(Path(self.dataset_root) / rel.lstrip("/"))
 
