@@ -19,7 +19,7 @@ from kdfplus_pl.protocol import run
     ("method=kdf_plus method.memory.num_pairs=100000", r"memory share is \d+ pairs\. Fix: lower method.memory.num_pairs"),
     ("method=kdf_plus method.memory.num_pairs=2", r"num_pairs=2 is smaller than the number of domains \(4\)"),
     ("checkpoint.every_n_train_steps=0", r"checkpoint.every_n_train_steps=0 must be null .* or an integer >= 1"),
-    ("data.preprocess.num_points=0", r"preprocess.num_points=0 is invalid: allowed an integer >= 1"),
+    ("data.preprocess.num_points=0", r"data.preprocess.num_points=0: a backbone needs at least 16 points"),
     ("protocol.mode=joint method=kdf_plus", r"protocol.mode=joint .* use method=finetune"),
 ])
 def test_bad_settings_fail_before_training(compose_cfg, tiny_stores, tmp_path, override, match):
