@@ -2,11 +2,13 @@
 
     python tools/kill_resume.py [--trials 50 --seed 0 --workdir /tmp/kdfplus-kills]
 
-One uninterrupted reference run first (it also builds the tiny stores and measures how long a run
-takes). Then each trial starts the same command, kills it after a random delay in [0, that time]
-(during preparation, training, evaluation, the memory update or a checkpoint write, wherever it
-happens to be), reruns it to the end and compares its results.json recalls and memory buffer with
-the reference's, bit for bit. Prints one line per trial and the count; exits 1 if any differ.
+Two uninterrupted reference runs first: one that builds the tiny stores, one that finds them, to
+measure how long a run takes with and without preparation. Then each trial starts the same command
+and kills it after a random delay in [0, that time] (every tenth trial starts from an empty data
+folder, so its kill may land in the preparation), wherever it happens to be: training, evaluation,
+the memory update, a checkpoint write. It reruns the command to the end and compares its
+results.json recalls and memory buffer with the reference's, bit for bit. A trial whose run ended
+before its kill is reported as such. Prints one line per trial and the counts; exits 1 if any differ.
 Same settings as tests/test_faults.py (one thread, num_workers=0).
 """
 
@@ -56,22 +58,26 @@ def main() -> int:
     args = ap.parse_args()
     shutil.rmtree(args.workdir, ignore_errors=True)
     data_root = args.workdir / "stores"
-    t0 = time.perf_counter()
     ref_dir = args.workdir / "reference"
+    t0 = time.perf_counter()
     subprocess.run(command(data_root, ref_dir), env=env(), check=True, capture_output=True)
-    shutil.rmtree(data_root)  # so the first trials can be killed during preparation too
+    span_prep = time.perf_counter() - t0
+    t0 = time.perf_counter()
     subprocess.run(command(data_root, args.workdir / "reference2"), env=env(), check=True, capture_output=True)
-    span = time.perf_counter() - t0
-    span /= 2
+    span_run = time.perf_counter() - t0
     ref = ending(ref_dir)
-    print(f"reference run: {span:.1f} s; killing each trial after U(0, {span:.1f}) s", flush=True)
+    if ending(args.workdir / "reference2") != ref:
+        print("the two uninterrupted runs differ: the run is not deterministic here", flush=True)
+        return 1
+    print(f"reference runs: {span_prep:.1f} s with preparation, {span_run:.1f} s without", flush=True)
     rng = random.Random(args.seed)
-    same = 0
+    same = kills = 0
     for k in range(args.trials):
         run_dir = args.workdir / f"trial{k}"
-        if k % 10 == 0:
+        prep = k % 10 == 0
+        if prep:
             shutil.rmtree(data_root, ignore_errors=True)  # every tenth trial also prepares the data again
-        delay = rng.uniform(0, span)
+        delay = rng.uniform(0, span_prep if prep else span_run)
         proc = subprocess.Popen(command(data_root, run_dir), env=env(), stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
         try:
@@ -84,9 +90,11 @@ def main() -> int:
         rerun = subprocess.run(command(data_root, run_dir), env=env(), capture_output=True, text=True)
         ok = rerun.returncode == 0 and ending(run_dir) == ref
         same += ok
+        kills += killed
         print(f"trial {k:2d}: killed at {delay:5.1f} s{'' if killed else ' (had finished)'}: "
               f"{'identical' if ok else 'DIFFERENT: ' + rerun.stderr[-300:]}", flush=True)
-    print(f"{same} of {args.trials} killed runs resumed to identical numbers and memory")
+    print(f"{kills} of {args.trials} trials were killed before their run ended; {same} of {args.trials} ended "
+          "with identical numbers and memory")
     return 0 if same == args.trials else 1
 
 
