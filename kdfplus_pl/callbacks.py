@@ -97,30 +97,6 @@ class MemoryUpdate:
             self.buffer.load_state_dict(trainer.strategy.broadcast(self.buffer.state_dict(), src=0))
 
 
-class FaultInjection(L.Callback):
-    """Test hook: send this process a signal at a chosen protocol-level step.
-
-    ``KDFPLUS_FAULT_KILL_AT_STEP=<step>`` (and optionally ``KDFPLUS_FAULT_SIGNAL=USR1|TERM|KILL``,
-    default KILL). Fault-injection tests use it to kill or preempt a run (or a sweep worker) at a
-    deterministic point and check that the rerun resumes. Only added when the variable is set;
-    fires once.
-    """
-
-    def __init__(self, step: int, signal_name: str = "KILL"):
-        import signal
-
-        self.step = int(step)
-        self.signum = getattr(signal, f"SIG{signal_name.upper()}")
-        self.fired = False
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        import os
-
-        if not self.fired and pl_module.step_offset + trainer.global_step >= self.step:
-            self.fired = True
-            os.kill(os.getpid(), self.signum)
-
-
 class FaultPoints(L.Callback):
     """Passes the ``train_step`` fault point after every training batch (see :mod:`kdfplus_pl.faults`)."""
 

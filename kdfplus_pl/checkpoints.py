@@ -1,10 +1,10 @@
 """Checkpoints that survive a kill at any moment, and a resume that never trusts a damaged one.
 
 :class:`AtomicCheckpointIO` is the Lightning checkpoint plugin of every domain's trainer. Each
-save serialises to memory, writes ``<name>.tmp``, fsyncs it, keeps the previous file as
-``<name>.prev`` (with its checksum), writes the new sha256 beside it (``<name>.sha256``) and
-renames the temp file into place. A kill leaves either the old or the new checkpoint whole,
-plus a ``.prev`` to fall back on.
+save (:func:`save_checked`, also used for the protocol checkpoints) serialises to memory, moves
+the previous file and its checksum to ``<name>.prev``, writes the new file atomically (temp file,
+fsync, rename) and then its sha256 beside it (``<name>.sha256``). A kill leaves the previous
+checkpoint whole, and the new one whole or absent.
 
 :func:`resume_checkpoint` picks the newest candidate (``last.ckpt``, SLURM's ``hpc_ckpt_*.ckpt``
 and their ``.prev``) whose bytes match its recorded sha256 and which loads with
@@ -25,7 +25,7 @@ import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
-from kdfplus_pl.faults import fault_point
+from kdfplus_pl.utils import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -34,55 +34,37 @@ def _sidecar(path: Path) -> Path:
     return path.with_name(path.name + ".sha256")
 
 
-def _write_synced(path: Path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """TorchCheckpointIO with temp-file + fsync + rename writes, a checksum and one previous copy."""
+    """TorchCheckpointIO whose saves go through :func:`save_checked`, keeping one previous copy."""
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any | None = None) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        buf = io.BytesIO()
-        torch.save(checkpoint, buf)
-        data = buf.getvalue()
-        tmp = path.with_name(path.name + ".tmp")
-        _write_synced(tmp, data)
-        fault_point("checkpoint_write")  # the new file is complete but not in place yet
-        if path.exists():
-            prev = path.with_name(path.name + ".prev")
-            if _sidecar(path).exists():
-                os.replace(_sidecar(path), _sidecar(prev))
-            os.replace(path, prev)
-        _write_synced(_sidecar(path).with_suffix(".sha256.tmp"), hashlib.sha256(data).hexdigest().encode())
-        os.replace(_sidecar(path).with_suffix(".sha256.tmp"), _sidecar(path))
-        os.replace(tmp, path)
+        save_checked(checkpoint, Path(path), keep_previous=True)
 
     def remove_checkpoint(self, path) -> None:
         super().remove_checkpoint(path)
-        for extra in (_sidecar(Path(path)),):
-            if extra.exists():
-                extra.unlink()
+        if _sidecar(Path(path)).exists():
+            _sidecar(Path(path)).unlink()
 
 
-def save_checked(obj: Any, path: Path) -> None:
-    """``torch.save`` atomically (temp, fsync, rename) with a sha256 beside the file (protocol checkpoints)."""
+def save_checked(obj: Any, path: Path, keep_previous: bool = False) -> None:
+    """``torch.save`` atomically (temp, fsync, rename) with its sha256 beside the file.
+
+    ``keep_previous`` first moves an existing file and its checksum to ``<name>.prev``: a kill
+    while the new one is written then leaves the previous one to resume from.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     torch.save(obj, buf)
     data = buf.getvalue()
-    tmp = path.with_name(path.name + ".tmp")
-    _write_synced(tmp, data)
-    fault_point("checkpoint_write")
-    side_tmp = path.with_name(path.name + ".sha256.tmp")
-    _write_synced(side_tmp, hashlib.sha256(data).hexdigest().encode())
-    os.replace(side_tmp, _sidecar(path))
-    os.replace(tmp, path)
+    if keep_previous and path.exists():
+        prev = path.with_name(path.name + ".prev")
+        if _sidecar(path).exists():
+            os.replace(_sidecar(path), _sidecar(prev))
+        os.replace(path, prev)
+    atomic_write_bytes(path, data)  # passes the checkpoint_write fault point before its rename
+    # Written after the file: a kill in between leaves a whole file without a checksum, which the
+    # resume check then accepts on a weights-only load alone.
+    atomic_write_bytes(_sidecar(path), hashlib.sha256(data).hexdigest().encode(), fault=False)
 
 
 def load_checked(path: Path) -> Any:

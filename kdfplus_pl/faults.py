@@ -11,8 +11,9 @@ the signal the n-th time (1-based) the process reaches ``point``. The points:
 ``checkpoint_write``   while a checkpoint is being written (temp file complete, not yet renamed)
 =====================  =================================================================
 
-The reliability tests (``tests/test_faults.py``) and ``tools/kill_resume.py`` use it to kill a
-run at chosen moments and check that the rerun ends with the same numbers. Unset, it costs one
+The reliability tests (``tests/test_faults.py``, and the preemption and sweep tests with
+``train_step:<n>:USR1|TERM|KILL``) use it to kill a run at chosen moments and check that the
+rerun ends with the same numbers. Unset, it costs one
 dictionary lookup.
 """
 
@@ -41,19 +42,16 @@ def fault_point(name: str) -> None:
 
     ``KDFPLUS_FAULT_TRACE=1`` prints every pass (``fault point <name> <n>``) to stderr, to choose points."""
     spec = _spec()
-    if os.environ.get("KDFPLUS_FAULT_TRACE"):
-        _counts[name] = _counts.get(name, 0) + 1
+    trace = bool(os.environ.get("KDFPLUS_FAULT_TRACE"))
+    if not trace and (spec is None or spec[0] != name):
+        return
+    _counts[name] = _counts.get(name, 0) + 1
+    if trace:
         import sys
         import traceback
 
         where = traceback.extract_stack(limit=3)[0]
         print(f"fault point {name} {_counts[name]} ({where.filename.rsplit('/', 1)[-1]}:{where.lineno})",
               file=sys.stderr, flush=True)
-        if spec is not None and spec[0] == name and _counts[name] == spec[1]:
-            os.kill(os.getpid(), spec[2])
-        return
-    if spec is None or spec[0] != name:
-        return
-    _counts[name] = _counts.get(name, 0) + 1
-    if _counts[name] == spec[1]:
+    if spec is not None and spec[0] == name and _counts[name] == spec[1]:
         os.kill(os.getpid(), spec[2])

@@ -30,7 +30,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from kdfplus_pl.callbacks import BatchExpansion, CheckpointOnSigterm, FaultInjection, FaultPoints, MemoryUpdate
+from kdfplus_pl.callbacks import BatchExpansion, CheckpointOnSigterm, FaultPoints, MemoryUpdate
 from kdfplus_pl.checkpoints import AtomicCheckpointIO, DomainCheckpoint, load_checked, resume_checkpoint, save_checked
 from kdfplus_pl.config import domain_configs, is_joint, validate_config
 from kdfplus_pl.data.datamodule import DomainDataModule
@@ -381,11 +381,8 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
         every_n_train_steps=steps,
     )
     callbacks = [expansion, CheckpointOnSigterm(), checkpoint]
-    if os.environ.get("KDFPLUS_FAULT"):
+    if os.environ.get("KDFPLUS_FAULT") or os.environ.get("KDFPLUS_FAULT_TRACE"):
         callbacks.append(FaultPoints())
-    if os.environ.get("KDFPLUS_FAULT_KILL_AT_STEP"):
-        callbacks.append(FaultInjection(int(os.environ["KDFPLUS_FAULT_KILL_AT_STEP"]),
-                                        os.environ.get("KDFPLUS_FAULT_SIGNAL", "KILL")))
     # Checkpoints are written atomically with a checksum and a previous copy (kdfplus_pl/checkpoints.py).
     plugins = [AtomicCheckpointIO(), *requeue_plugins().get("plugins", [])]
     trainer = instantiate(

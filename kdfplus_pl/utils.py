@@ -9,7 +9,10 @@ from pathlib import Path
 from kdfplus_pl.faults import fault_point
 
 
-def _atomic(path: Path, write) -> None:
+def _atomic(path: Path, write, fault: bool = True) -> None:
+    """Write through ``write(f)`` into a temp file beside ``path``, fsync it, rename it into place.
+
+    ``fault``: pass the ``checkpoint_write`` fault point between the fsync and the rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -18,7 +21,8 @@ def _atomic(path: Path, write) -> None:
             write(f)
             f.flush()
             os.fsync(f.fileno())
-        fault_point("checkpoint_write")
+        if fault:
+            fault_point("checkpoint_write")
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -28,3 +32,7 @@ def _atomic(path: Path, write) -> None:
 
 def atomic_write_text(path: Path, text: str) -> None:
     _atomic(path, lambda f: f.write(text.encode()))
+
+
+def atomic_write_bytes(path: Path, data: bytes, fault: bool = True) -> None:
+    _atomic(path, lambda f: f.write(data), fault=fault)

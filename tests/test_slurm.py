@@ -116,7 +116,7 @@ def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(unint
                SLURM_JOB_ID="4242", SLURM_NTASKS="1", SLURM_NTASKS_PER_NODE="1", SLURM_JOB_NAME="kdfplus", SLURM_NNODES="1",
                SLURM_NODEID="0", SLURM_PROCID="0", SLURM_LOCALID="0", SLURM_NODELIST="node1")
     cmd = [str(Path(sys.executable).with_name("kdfplus-train")), *common, f"output.root={tmp_path / 'slurm'}"]
-    first = subprocess.run(cmd, env={**env, "KDFPLUS_FAULT_KILL_AT_STEP": "6", "KDFPLUS_FAULT_SIGNAL": signal_name},
+    first = subprocess.run(cmd, env={**env, "KDFPLUS_FAULT": f"train_step:6:{signal_name}"},
                            capture_output=True, text=True, timeout=300)
     if signal_name == "USR1":  # Lightning saves hpc_ckpt_<n> and requeues; the fake scontrol stops the job
         assert first.returncode == -9, first.stdout[-2000:] + first.stderr[-2000:]

@@ -93,7 +93,7 @@ def test_two_workers_on_one_journal_then_a_killed_worker_finishes_its_trial(tmp_
 
     # A worker killed mid-trial, restarted under the same id, finishes that same trial.
     killed = subprocess.run(_worker_cmd(path, tmp_path, data_root, "--n-trials", "5"), capture_output=True, text=True,
-                            env=_env(KDFPLUS_WORKER_ID="w9", KDFPLUS_FAULT_KILL_AT_STEP="2"), timeout=300)
+                            env=_env(KDFPLUS_WORKER_ID="w9", KDFPLUS_FAULT="train_step:2"), timeout=300)
     assert killed.returncode == -9
     running = sweep.open_study(spec, storage).get_trials(states=(TrialState.RUNNING,))
     assert [t.number for t in running] == [4]

@@ -35,7 +35,7 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -214,14 +214,14 @@ class DomainStore:
             os.fsync(f.fileno())
         try:
             # Validate before the rename: a store that cannot be trained or scored never looks complete.
-            DomainStore.open(tmp, verify=False)
+            store = DomainStore.open(tmp, verify=False)
         except DataError as exc:
             shutil.rmtree(tmp, ignore_errors=True)
             raise DataError(str(exc).replace(str(tmp), str(root))) from None
         if root.exists():
             shutil.rmtree(root)
-        os.replace(tmp, root)
-        return DomainStore.open(root, verify=False)  # just written and hashed
+        os.replace(tmp, root)  # the open memory map follows the renamed file
+        return replace(store, root=root)
 
     # ------------------------------------------------------------------- open
     @staticmethod

@@ -18,8 +18,8 @@ def find_root(root: str | Path | None, subdirs: Iterable[str], marker, what: str
     dataset's own folder.
     """
     if root is None or str(root) in ("", "None", "???"):
-        raise ConfigError(f"{what}: no data root given. Fix: pass data_root=/path/to/datasets "
-                          f"(or {hint}).")
+        raise ConfigError(f"{what}: no data root given. Fix: pass data_root=/path/to/datasets, the folder that "
+                          f"holds the dataset ({hint}), or set KDFPLUS_DATA_ROOT.")
     base = Path(str(root)).expanduser()
     if not base.is_dir():
         raise DataError(f"{what}: data root {base} does not exist or is not a folder. Fix: pass data_root= the "
