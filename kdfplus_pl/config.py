@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import warnings
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
@@ -57,13 +58,11 @@ def validate_config(cfg: DictConfig) -> None:
                f"takes no continual-learning method: use method=finetune (got method={cfg.method.name}).")
         _check(stop is None, "protocol.stop_after does not apply to protocol.mode=joint (one training stage).")
     _check(cfg.eval.batch_size >= 1, f"eval.batch_size={cfg.eval.batch_size} must be >= 1.")
-    n = cfg.data.preprocess.num_points
-    _check(isinstance(n, int) and n >= 16, f"data.preprocess.num_points={n!r}: a backbone needs at least 16 points a "
-           "cloud (BatchNorm over points, NetVLAD clusters, voxels); the paper uses 4096.")
-    if cfg.backbone.name in ("minkloc3d", "casspr") and n < 1024:
-        import warnings
-
-        warnings.warn(f"backbone={cfg.backbone.name} with data.preprocess.num_points={n}: at 0.01 voxels so few points "
+    points = cfg.data.preprocess.num_points
+    _check(isinstance(points, int) and points >= 16, f"data.preprocess.num_points={points!r}: a backbone needs at "
+           "least 16 points a cloud (BatchNorm over points, NetVLAD clusters, voxels); the paper uses 4096.")
+    if cfg.backbone.name in ("minkloc3d", "casspr") and points < 1024:
+        warnings.warn(f"backbone={cfg.backbone.name} with data.preprocess.num_points={points}: at 0.01 voxels so few points "
                       "leave isolated voxels and the sparse convolutions see little structure (docs/backbones.md: "
                       "MinkLoc3D reached 25 R@1 at 512 points, 58.5 at 4096). Use 4096 points.", stacklevel=2)
     steps = cfg.checkpoint.get("every_n_train_steps")

@@ -14,17 +14,19 @@ restarts ``global_step`` and the curves of domain 2 must follow domain 1's.
 
 from __future__ import annotations
 
+import logging
 from typing import Any, Sequence
 
 import lightning as L
 import torch
 from torch import nn
 
-from kdfplus_pl.faults import fault_point
 from kdfplus_pl.data.augment import augment_batch
 from kdfplus_pl.data.datamodule import geometric_masks
 import copy
 
+from kdfplus_pl.errors import TrainingDiverged
+from kdfplus_pl.faults import fault_point
 from kdfplus_pl.losses import BatchHardTripletLoss
 from kdfplus_pl.methods.compose import Method
 from kdfplus_pl.models.loss_head import LossHead, loss_head_mse
@@ -197,18 +199,15 @@ class ContinualLPRModule(L.LightningModule):
             bad = trainer.strategy.reduce(bad.float(), reduce_op="max") > 0
         if not bool(bad):
             self.nonfinite_streak = 0
+            self.nonfinite_terms.clear()  # the message names the terms of the current streak
             return False
         self.nonfinite_steps += 1
         self.nonfinite_streak += 1
         culprits = [k for k, v in terms.items() if not bool(torch.isfinite(v.detach()).all())] or ["total"]
         self.nonfinite_terms.update(culprits)
-        import logging
-
         logging.getLogger(__name__).warning("step %d: non-finite loss (%s); step skipped (%d so far)",
                                             int(self.global_step), ", ".join(culprits), self.nonfinite_steps)
         if self.nonfinite_streak >= self.max_nonfinite_steps:
-            from kdfplus_pl.errors import TrainingDiverged
-
             raise TrainingDiverged(
                 f"the loss was NaN or infinite for {self.nonfinite_streak} steps in a row (domain {self.domain_id}, "
                 f"step {int(self.global_step)}); non-finite term(s): {', '.join(sorted(self.nonfinite_terms))}. "

@@ -99,6 +99,51 @@ def default_workers(n_files: int) -> int:
     return min(os.cpu_count() or 1, 8) if n_files >= 4 * CHUNK else 1
 
 
+def run_chunks(fn, args: list[tuple], sizes: list[int], shape: tuple[int, ...], cache: list[Path | None],
+               workers: int, desc: str) -> tuple[list[np.ndarray], int]:
+    """``fn(*args[k])`` for every chunk k, each a float32 array of shape ``(sizes[k], *shape)``.
+
+    A result already saved at ``cache[k]`` is loaded instead of recomputed, so a killed preparation
+    resumes; a new one is saved there (then the ``prepare_chunk`` fault point passes). Chunks run in
+    ``workers`` spawned processes, or in this one when they cannot start. Returns the results and how
+    many items were resumed. The real sources and the synthetic generator both prepare through it.
+    """
+    from tqdm.auto import tqdm
+
+    results: list[np.ndarray | None] = [None] * len(args)
+    for k, path in enumerate(cache):
+        if path is not None and path.exists():
+            results[k] = load_chunk(path, (sizes[k], *shape))
+    todo = [k for k, r in enumerate(results) if r is None]
+    reused = sum(sizes) - sum(sizes[k] for k in todo)
+    bar = tqdm(total=sum(sizes), initial=reused, desc=desc, leave=False)
+
+    def keep(k: int, arr: np.ndarray) -> None:
+        results[k] = arr
+        if cache[k] is not None:
+            save_chunk(cache[k], arr)
+            fault_point("prepare_chunk")
+        bar.update(len(arr))
+
+    if workers > 1 and len(todo) > 1:
+        try:
+            # spawn, not fork: the parent may hold torch's thread pools, which do not survive a fork.
+            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=get_context("spawn")) as pool:
+                futures = {pool.submit(fn, *args[k]): k for k in todo}
+                for fut in as_completed(futures):
+                    keep(futures[fut], fut.result())
+        except BrokenProcessPool:
+            # Typically a script that prepares at import time without `if __name__ == "__main__":`,
+            # which every spawned worker re-runs. The output does not depend on the workers.
+            log.warning("%s: worker processes failed; preparing the rest in this process (guard a script's top "
+                        "level with `if __name__ == \"__main__\":` to use workers)", desc)
+    for k in todo:
+        if results[k] is None:
+            keep(k, fn(*args[k]))
+    bar.close()
+    return results, reused
+
+
 def preprocess_files(
     files: list[ScanFile],
     reader: str,
@@ -117,46 +162,15 @@ def preprocess_files(
         raise DataError(f"{desc}: no scan files to prepare. Fix: check the data root and the sequence / run names.")
     t0 = time.perf_counter()
     chunks = [files[a:a + CHUNK] for a in range(0, len(files), CHUNK)]
-    out = np.empty((len(files), num_points, 3), np.float32)
     work = Path(work_dir) if work_dir is not None else None
     if work is not None:
         work.mkdir(parents=True, exist_ok=True)
-    paths = [work / f"chunk-{k:05d}-{_digest(c, reader, pre, num_points, seed)}.npy" if work else None
+    cache = [work / f"chunk-{k:05d}-{_digest(c, reader, pre, num_points, seed)}.npy" if work else None
              for k, c in enumerate(chunks)]
-    todo, reused = [], 0
-    for k, c in enumerate(chunks):
-        arr = load_chunk(paths[k], (len(c), num_points, 3)) if paths[k] is not None and paths[k].exists() else None
-        if arr is None:
-            todo.append(k)
-        else:
-            out[k * CHUNK:k * CHUNK + len(c)] = arr
-            reused += len(c)
-    bar = tqdm(total=len(files), initial=reused, desc=desc, unit="scan", leave=False)
-
-    def keep(k: int, arr: np.ndarray) -> None:
-        out[k * CHUNK:k * CHUNK + len(arr)] = arr
-        if paths[k] is not None:
-            save_chunk(paths[k], arr)
-        bar.update(len(arr))
-        fault_point("prepare_chunk")
-
-    n_workers = default_workers(len(todo) * CHUNK) if workers is None else max(int(workers), 1)
-    done: set[int] = set()
-    if n_workers > 1 and len(todo) > 1:
-        try:
-            # spawn, not fork: the parent may hold torch's thread pools, which do not survive a fork.
-            with ProcessPoolExecutor(min(n_workers, len(todo)), mp_context=get_context("spawn")) as pool:
-                futures = {pool.submit(_chunk_job, chunks[k], reader, pre, num_points, seed): k for k in todo}
-                for fut in as_completed(futures):
-                    keep(futures[fut], fut.result())
-                    done.add(futures[fut])
-        except BrokenProcessPool:
-            log.warning("%s: worker processes failed; preparing the remaining scans in this process (guard a "
-                        "script's top level with `if __name__ == \"__main__\":` to use workers)", desc)
-    for k in todo:
-        if k not in done:
-            keep(k, _chunk_job(chunks[k], reader, pre, num_points, seed))
-    bar.close()
+    n_workers = default_workers(len(files)) if workers is None else max(int(workers), 1)
+    results, reused = run_chunks(_chunk_job, [(c, reader, pre, num_points, seed) for c in chunks],
+                                 [len(c) for c in chunks], (num_points, 3), cache, n_workers, desc)
+    out = np.concatenate(results)
     elapsed = time.perf_counter() - t0
     made = len(files) - reused
     msg = (f"{desc}: {len(files)} scans ({reused} resumed) in {elapsed:.1f} s, "

@@ -30,17 +30,13 @@ import math
 import os
 import time
 from dataclasses import asdict
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from kdfplus_pl.data.sources.files import load_chunk, save_chunk
+from kdfplus_pl.data.sources.files import run_chunks
 from kdfplus_pl.errors import ConfigError
-from kdfplus_pl.faults import fault_point
 from kdfplus_pl.sim.sensors import SENSORS, SensorSpec, pushbroom_submap, spinning_scan
 from kdfplus_pl.sim.worlds import LAYOUTS, World, make_world
 
@@ -198,47 +194,19 @@ class SyntheticSource:
             workers = min(os.cpu_count() or 1, 4) if n_trav * n_scan >= 400 else 1
         chunk = max(n_scan // 5, 1)
         jobs = [(t, list(range(a, min(a + chunk, n_scan)))) for t in range(n_trav) for a in range(0, n_scan, chunk)]
-        clouds = np.zeros((n_trav * n_scan, preprocess.num_points, 3), np.float32)
-        bar = tqdm(total=n_trav * n_scan, desc=f"simulating {self.names['world']} ({self.names['sensor']})", leave=False)
-        args = [(self, world, scenes[t], trajs[t], t, idx, preprocess) for t, idx in jobs]
-        done: set[int] = set()
         # Finished chunks are kept in the store's work folder (its name carries the fingerprint), so a
         # killed generation resumes with them.
         work = Path(work_dir) if work_dir is not None else None
         if work is not None:
             work.mkdir(parents=True, exist_ok=True)
-        cache = [work / f"sim-{k:04d}.npy" if work is not None else None for k in range(len(jobs))]
-
-        def store(k: int, result, save: bool = True) -> None:
-            t, idx, out = result
+        results, _ = run_chunks(
+            _simulate_chunk, [(self, world, scenes[t], trajs[t], t, idx, preprocess) for t, idx in jobs],
+            [len(idx) for _, idx in jobs], (preprocess.num_points, 3),
+            [work / f"sim-{k:04d}.npy" if work is not None else None for k in range(len(jobs))], workers,
+            f"simulating {self.names['world']} ({self.names['sensor']})")
+        clouds = np.zeros((n_trav * n_scan, preprocess.num_points, 3), np.float32)
+        for (t, idx), out in zip(jobs, results):
             clouds[t * n_scan + np.asarray(idx)] = out
-            if save and cache[k] is not None:
-                save_chunk(cache[k], out)
-                fault_point("prepare_chunk")
-            done.add(k)
-            bar.update(len(idx))
-
-        for k, (t, idx) in enumerate(jobs):
-            if cache[k] is not None and cache[k].exists():
-                arr = load_chunk(cache[k], (len(idx), preprocess.num_points, 3))
-                if arr is not None:
-                    store(k, (t, idx, arr), save=False)
-        todo = [k for k in range(len(jobs)) if k not in done]
-        if workers > 1 and len(todo) > 1:
-            try:
-                # spawn, not fork: the parent may hold torch's thread pools, which do not survive a fork.
-                with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-                    for k, result in zip(todo, pool.map(_simulate_chunk, *zip(*[args[k] for k in todo]))):
-                        store(k, result)
-            except BrokenProcessPool:
-                # Typically a script that builds at import time without `if __name__ == "__main__":`,
-                # which every spawned worker re-runs. The output does not depend on the workers.
-                log.warning("synthetic source: worker processes failed; generating the remaining scans in this "
-                            "process (guard a script's top level with `if __name__ == \"__main__\":` to use workers)")
-        for k, a in enumerate(args):
-            if k not in done:
-                store(k, _simulate_chunk(*a))
-        bar.close()
         positions = np.concatenate([tr["position"] for tr in trajs])
         centres, half = self.test_regions(world)
         box = np.abs(positions[:, None, :] - centres[None]).max(axis=2)
@@ -269,4 +237,4 @@ def _simulate_chunk(source: SyntheticSource, world: World, scene, traj, t: int, 
         rng = source.scan_rng(t, i)
         raw = source.simulate(world, scene, traj, i, rng, preprocess.max_range)
         out[k] = preprocess_scan(raw, preprocess, rng, source=f"{source.names['world']}/run{t}/scan{i}")
-    return t, idx, out
+    return out
