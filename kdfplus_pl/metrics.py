@@ -173,22 +173,34 @@ def nearest_neighbours_faiss(
 # --------------------------------------------------------------------------- #
 # retrieval recall
 # --------------------------------------------------------------------------- #
-def _index_set(p: Any) -> set[int]:
+def _flat_indices(p: Any) -> np.ndarray:
     if isinstance(p, torch.Tensor):
-        return set(p.reshape(-1).tolist())
-    return {int(v) for v in np.asarray(p).reshape(-1).tolist()}
+        return p.detach().cpu().reshape(-1).numpy().astype(np.int64, copy=False)
+    return np.asarray(list(p) if isinstance(p, (set, frozenset)) else p, dtype=np.int64).reshape(-1)
 
 
-def _hit_counts(neighbours: np.ndarray, positive_sets: list[set[int]], ks: Sequence[int]) -> list[int]:
-    """For each k in ``ks``: how many rows have a true match among their first k."""
-    counts = [0] * len(ks)
-    for row, pos in zip(neighbours.tolist(), positive_sets):
-        # rank of the first true match (len(row) if none): hit for every k > rank
-        rank = next((r for r, j in enumerate(row) if j in pos), len(row))
-        for c, k in enumerate(ks):
-            if rank < k:
-                counts[c] += 1
-    return counts
+def _hit_counts(neighbours: np.ndarray, positives: Sequence[Any], ks: Sequence[int]) -> list[int]:
+    """For each k in ``ks``: how many rows have a true match (an index of ``positives[row]``) among their first k.
+
+    Vectorised: every (row, true match) becomes one integer key in a sorted array, and the
+    (row, neighbour) keys are looked up in it with one ``searchsorted``, rather than a Python set per
+    row (a 20,000-query Recall@1 spent a third of its time there).
+    """
+    neighbours = np.asarray(neighbours, dtype=np.int64)
+    rows, k = neighbours.shape
+    parts = [_flat_indices(p) for p in positives]
+    lengths = np.fromiter((len(x) for x in parts), dtype=np.int64, count=len(parts))
+    flat = np.concatenate(parts) if parts else np.zeros(0, np.int64)
+    if rows == 0 or flat.size == 0:
+        return [0] * len(ks)
+    width = int(max(neighbours.max(initial=0), flat.max())) + 1
+    truth = np.sort(np.repeat(np.arange(rows, dtype=np.int64), lengths) * width + flat)
+    keys = np.arange(rows, dtype=np.int64)[:, None] * width + neighbours
+    at = np.minimum(np.searchsorted(truth, keys), truth.size - 1)
+    hit = truth[at] == keys  # (rows, k)
+    # rank of the first true match (k if none): a hit for every k' > rank
+    rank = np.where(hit.any(axis=1), hit.argmax(axis=1), k)
+    return [int((rank < kk).sum()) for kk in ks]
 
 
 def one_percent_k(num_database: int) -> int:
@@ -213,7 +225,7 @@ def recall_at_k(query: Any, database: Any, positives: Sequence[Sequence[int]], k
         return float("nan")
     # Only queries that count are searched.
     _, idx = nearest_neighbours(q[keep], database, k)
-    (hits,) = _hit_counts(idx.cpu().numpy(), [_index_set(positives[i]) for i in keep], [k])
+    (hits,) = _hit_counts(idx.cpu().numpy(), [positives[i] for i in keep], [k])
     return 100.0 * hits / len(keep)
 
 
@@ -300,7 +312,7 @@ def multi_session_recall(
                 continue
             _, nn = nearest_neighbours(emb[q_idx[keep]], emb[db_idx], k1pct)
             hit1, hitpct = _hit_counts(
-                nn.cpu().numpy(), [set(matches[m]) for m in keep], [1, k1pct]
+                nn.cpu().numpy(), [matches[m] for m in keep], [1, k1pct]
             )
             r1.append(100.0 * hit1 / len(keep))
             r1pct.append(100.0 * hitpct / len(keep))

@@ -433,6 +433,15 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     atomic_write_text(run_dir / "progress.json", json.dumps({"completed": t, "domains": names}))
 
 
+def peak_memory_mb() -> dict[str, float]:
+    """Peak resident memory of this process and of its largest finished child (data workers, generation)."""
+    import resource
+
+    kb = 1024.0  # Linux reports ru_maxrss in kilobytes
+    return {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / kb,
+            "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / kb}
+
+
 def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_start: float) -> dict[str, Any]:
     """results.json over the completed steps, plots and the printed table."""
     names, T = state.names, len(state.names)
@@ -453,7 +462,8 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
         extra={"batch_size_history": state.batch_history, "run_dir": str(run_dir),
                "untrained_recall_at_1": state.untrained, "wall_time_s": time.perf_counter() - t_start,
                "completed_steps": k, "protocol_domains": names,
-               "recall_at_1_per_group": state.per_group, "nonfinite_steps_skipped": state.nonfinite_steps},
+               "recall_at_1_per_group": state.per_group, "nonfinite_steps_skipped": state.nonfinite_steps,
+               **peak_memory_mb()},
     )
     heatmap = plot_recall_heatmap(names[:k], R, run_dir / "recall_matrix.png",
                                   title=f"{method} / {cfg.backbone.name}: Recall@1")
@@ -463,5 +473,6 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
     if k < T:
         print(f"[kdfplus] stopped after step {k}/{T} (protocol.stop_after); rerun without it to continue.", flush=True)
     print(f"[kdfplus] results: {run_dir / 'results.json'}  heatmap: {heatmap}", flush=True)
-    print(f"[kdfplus] wall time {results['wall_time_s']:.0f} s", flush=True)
+    print(f"[kdfplus] wall time {results['wall_time_s']:.0f} s, peak memory {results['peak_rss_mb']:.0f} MB "
+          f"(largest child process {results['peak_rss_children_mb']:.0f} MB)", flush=True)
     return {"run_dir": str(run_dir), **results}

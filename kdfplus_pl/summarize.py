@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 KEEP = ("domains", "recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "method", "backbone",
-        "seed", "untrained_recall_at_1", "wall_time_s")
+        "seed", "untrained_recall_at_1", "wall_time_s", "peak_rss_mb")
 
 
 def trim(result: dict[str, Any]) -> dict[str, Any]:

@@ -161,6 +161,35 @@ def test_feature_stn_identity_at_init():
     torch.testing.assert_close(t, torch.eye(64).expand(2, 64, 64))
 
 
+@pytest.mark.parametrize("batch_norm", [False, True])
+def test_stn_max_then_relu_matches_relu_then_max(batch_norm):
+    """The STN pools before its ReLU (cheaper); outputs and every gradient equal the published order."""
+    torch.manual_seed(0)
+    stn = STN(k=3, feature_dim=32, batch_norm=batch_norm).train()
+    torch.nn.init.normal_(stn.fc3.weight, std=0.1)  # away from the identity init, so the trunk gets gradients
+
+    def published(x):
+        from kdfplus_pl.models.pointnetvlad import pointwise
+
+        y = pointwise(pointwise(x, stn.conv1, stn.bn1), stn.conv2, stn.bn2)
+        y = pointwise(y, stn.conv3, stn.bn3).amax(dim=1)  # ReLU, then max over points
+        y = torch.relu(stn.bn4(stn.fc1(y)))
+        y = torch.relu(stn.bn5(stn.fc2(y)))
+        return (stn.fc3(y) + stn.identity).view(-1, 3, 3)
+
+    x = torch.randn(4, 64, 3)
+    grads = []
+    for fn in (stn, published):
+        stn.zero_grad()
+        out = fn(x)
+        out.pow(2).sum().backward()
+        grads.append((out.detach(), [p.grad.clone() for p in stn.parameters()]))
+    torch.testing.assert_close(grads[0][0], grads[1][0])
+    for a, b in zip(grads[0][1], grads[1][1]):
+        torch.testing.assert_close(a, b)
+    assert any(g.abs().sum() > 0 for g in grads[0][1][:2])  # the first layer learns: the check has teeth
+
+
 def test_stn_batch_norm_flag():
     with_bn = PointNetVLAD(**SMALL, stn_batch_norm=True)
     without = PointNetVLAD(**SMALL)

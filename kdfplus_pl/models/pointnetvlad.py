@@ -68,8 +68,9 @@ class STN(nn.Module):
         b = x.shape[0]
         x = pointwise(x, self.conv1, self.bn1)
         x = pointwise(x, self.conv2, self.bn2)
-        x = pointwise(x, self.conv3, self.bn3)
-        x = x.amax(dim=1)  # max over points
+        # max over points, then ReLU: relu(max(y)) == max(relu(y)) (ReLU is monotone), gradients included,
+        # and it spares a forward and a backward pass over the widest (B, P, 1024) tensor.
+        x = F.relu(pointwise(x, self.conv3, self.bn3, relu=False).amax(dim=1))
         x = F.relu(self.bn4(self.fc1(x)))
         x = F.relu(self.bn5(self.fc2(x)))
         x = self.fc3(x) + self.identity
