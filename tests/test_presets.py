@@ -55,6 +55,8 @@ def test_table_experiments_are_multiruns(compose_cfg, exp, key, n):
         assert (Path(config_dir()) / "method" / f"{method}.yaml").exists()
     if exp in ("table2", "fig5"):  # on the results preset
         assert cfg.trainer.max_epochs == 6 and cfg.backbone.name == "pointnetvlad_small"
+    else:  # Tables IV and V: the results schedule on MinkLoc3D, the paper's backbone for them
+        assert cfg.trainer.max_epochs == 6 and cfg.backbone.name == "minkloc3d" and cfg.method.name == "kdf_plus"
 
 
 def test_parallel_launcher_composes():

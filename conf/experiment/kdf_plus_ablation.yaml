@@ -1,9 +1,13 @@
 # @package _global_
 # The paper's Table V: full KDF+ and its four ablations, one protocol run each (a Hydra multirun):
 #   kdfplus-train experiment=kdf_plus_ablation            (add experiment-wide overrides as usual)
-# The paper ran it on MinkLoc3D; PointNetVLAD stands in until that backbone lands (docs/results.md).
+# On MinkLoc3D, as the paper ran it, with the `results` preset's schedule (6 epochs per domain, 512
+# points; docs/results.md); `backbone=pointnetvlad_small` gives the same rows on the demo's network.
 defaults:
+  - results
+  - override /backbone: minkloc3d
   - override /method: kdf_plus
+  - _self_
 
 hydra:
   mode: MULTIRUN

@@ -1,9 +1,13 @@
 # @package _global_
 # The paper's Table IV: sensitivity of KDF+ to the rehearsal weight ω (a Hydra multirun):
 #   kdfplus-train experiment=kdf_plus_omega
-# The paper ran it on MinkLoc3D; PointNetVLAD stands in until that backbone lands (docs/results.md).
+# On MinkLoc3D, as the paper ran it, with the `results` preset's schedule (6 epochs per domain, 512
+# points; docs/results.md); `backbone=pointnetvlad_small` gives the same rows on the demo's network.
 defaults:
+  - results
+  - override /backbone: minkloc3d
   - override /method: kdf_plus
+  - _self_
 
 hydra:
   mode: MULTIRUN
