@@ -22,12 +22,18 @@ import numpy as np
 import torch
 
 from kdfplus_pl.data.tuples import neighbours_within
-from kdfplus_pl.metrics import multi_session_recall, recall_at_k
+from kdfplus_pl.metrics import _hit_counts, multi_session_recall, recall_at_k
 
 
 def bare_torch(q: torch.Tensor, db: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
     return torch.cat([torch.cdist(q[s:s + chunk], db).topk(1, dim=1, largest=False).indices
                       for s in range(0, len(q), chunk)])
+
+
+def set_hit_count(neighbours: np.ndarray, positives) -> int:
+    """The hit test as first written, one Python set per query (the "before" of docs/benchmarks.md)."""
+    sets = [set(np.asarray(p).tolist()) for p in positives]
+    return sum(1 for row, pos in zip(neighbours.tolist(), sets) if row[0] in pos)
 
 
 def median_time(fn, repeats: int) -> float:
@@ -75,12 +81,18 @@ def main(argv=None) -> None:
         timings["bare faiss IndexFlatL2"] = bare_faiss
     except ImportError:
         print("faiss is not installed: comparing against torch alone")
+    nn1 = bare_torch(qt, dbt).numpy()
+    timings["hit test only, vectorised (now)"] = lambda: _hit_counts(nn1, positives, [1])
+    timings["hit test only, Python sets (before)"] = lambda: set_hit_count(nn1, positives)
     med = {name: median_time(fn, args.repeats) for name, fn in timings.items()}
     print(f"{n} queries x {n} database, {args.dim}-d, {args.threads} thread(s), median of {args.repeats}")
     for name, t in med.items():
         print(f"  {name:28s} {t:8.3f} s")
     bare = min(t for name, t in med.items() if name.startswith("bare"))
-    print(f"  Recall@1 / fastest bare search = {med['recall_at_k (R@1)'] / bare:.2f}  (target <= 1.2)")
+    print(f"  Recall@1 / fastest bare search = {med['recall_at_k (R@1)'] / bare:.2f}  (target <= 1.2); "
+          f"with the earlier set-based hit test it would be "
+          f"{(med['recall_at_k (R@1)'] - med['hit test only, vectorised (now)'] + med['hit test only, Python sets (before)']) / bare:.2f}")
+    assert _hit_counts(nn1, positives, [1])[0] == set_hit_count(nn1, positives)
 
     # The protocol's scoring of one domain: 4 runs of n/2 scans (half of them queries), all pairs.
     emb = torch.cat([dbt[: n // 2], qt[: n // 2]])

@@ -40,6 +40,20 @@ def gemm_gflops(reps: int = 5) -> tuple[float, int]:
     return best
 
 
+def published_stn_forward(self, x: torch.Tensor) -> torch.Tensor:
+    """The STN as first written (ReLU over every point, then the max): the "before" of docs/benchmarks.md."""
+    import torch.nn.functional as F
+
+    from kdfplus_pl.models.pointnetvlad import pointwise
+
+    b = x.shape[0]
+    x = pointwise(pointwise(x, self.conv1, self.bn1), self.conv2, self.bn2)
+    x = pointwise(x, self.conv3, self.bn3).amax(dim=1)
+    x = F.relu(self.bn4(self.fc1(x)))
+    x = F.relu(self.bn5(self.fc2(x)))
+    return (self.fc3(x) + self.identity).view(b, self.k, self.k)
+
+
 def step(model: torch.nn.Module, opt: torch.optim.Optimizer, clouds: torch.Tensor) -> None:
     opt.zero_grad(set_to_none=True)
     # A stand-in for the triplet loss: the arithmetic that matters is the backbone's, forward and backward.
@@ -54,6 +68,7 @@ def main(argv=None) -> None:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--points", type=int, default=4096)
     p.add_argument("--profile", action="store_true")
+    p.add_argument("--before", action="store_true", help="also time the STN's earlier ReLU-then-max order")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -77,6 +92,22 @@ def main(argv=None) -> None:
     gemm_after, _ = gemm_gflops()  # measured on both sides of the step times: the machine drifts
     gemm = max(gemm, gemm_after)
 
+    if args.before:
+        from kdfplus_pl.models.pointnetvlad import STN
+
+        current = STN.forward
+        STN.forward = published_stn_forward
+        try:
+            step(model, opt, clouds)
+            before = []
+            for _ in range(args.reps):
+                t = time.perf_counter()
+                step(model, opt, clouds)
+                before.append(time.perf_counter() - t)
+        finally:
+            STN.forward = current
+        t_before = statistics.median(before)
+
     rate = flops / t_step / 1e9
     print(f"PointNetVLAD (published sizes), {args.batch} clouds x {args.points} points, "
           f"{args.threads} thread(s), torch {torch.__version__}")
@@ -84,6 +115,9 @@ def main(argv=None) -> None:
     print(f"  step time (median of {args.reps}): {t_step:.3f} s  = {args.batch / t_step:.2f} clouds/s")
     print(f"  achieved: {rate:.1f} GFLOP/s; machine GEMM limit: {gemm:.1f} GFLOP/s ({n}x{n} float32 matmul)")
     print(f"  fraction of the GEMM limit: {rate / gemm:.2f}  (target >= 0.35)")
+    if args.before:
+        print(f"  before (STN: ReLU over every point, then max): {t_before:.3f} s, fraction "
+              f"{flops / t_before / 1e9 / gemm:.2f}; now / before = {t_step / t_before:.2f}")
 
     if args.profile:
         from torch.profiler import ProfilerActivity, profile

@@ -124,6 +124,24 @@ def test_recall_at_k_matches_python_loop(k):
     assert recall_at_k(torch.from_numpy(q), torch.from_numpy(db), [np.array(p) for p in positives], k) == pytest.approx(expected)
 
 
+def test_hit_counts_vectorised_matches_first_rank_loop():
+    from kdfplus_pl.metrics import _hit_counts
+
+    rng = np.random.default_rng(3)
+    nn = rng.integers(0, 500, (200, 6))
+    kinds = [list, set, np.asarray, torch.as_tensor]
+    positives = [kinds[i % 4](rng.choice(500, size=rng.integers(1, 30)).tolist()) for i in range(200)]  # duplicates too
+    expected = [0, 0, 0]
+    for row, pos in zip(nn.tolist(), positives):
+        pos = set(np.asarray(pos).tolist())
+        rank = next((r for r, j in enumerate(row) if j in pos), len(row))
+        for c, k in enumerate((1, 3, 6)):
+            expected[c] += rank < k
+    assert 0 < expected[0] < expected[2] < 200  # informative
+    assert _hit_counts(nn, positives, [1, 3, 6]) == expected
+    assert _hit_counts(np.zeros((0, 3), np.int64), [], [1]) == [0]
+
+
 def test_recall_at_k_skips_queries_without_positives():
     db = np.array([[0.0], [10.0], [20.0]], dtype=np.float32)
     q = np.array([[0.1], [10.1], [19.9], [5.0]], dtype=np.float32)
