@@ -27,7 +27,10 @@ def _load(run: Path) -> dict:
 
 def _last_epoch_stats(run: Path, T: int) -> tuple[list[float], list[float]]:
     """Per domain: active-triplet share and embedding norm averaged over its last logged epoch's steps."""
-    with open(run / "logs" / "metrics.csv", newline="") as f:
+    path = run / "logs" / "metrics.csv"
+    if not path.exists():  # a run with logger=none: no per-step logs, the columns show "–"
+        return [float("nan")] * T, [float("nan")] * T
+    with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     active, norm = [], []
     for t in range(T):
