@@ -68,9 +68,12 @@ class STN(nn.Module):
         b = x.shape[0]
         x = pointwise(x, self.conv1, self.bn1)
         x = pointwise(x, self.conv2, self.bn2)
-        # max over points, then ReLU: relu(max(y)) == max(relu(y)) (ReLU is monotone), gradients included,
-        # and it spares a forward and a backward pass over the widest (B, P, 1024) tensor.
-        x = F.relu(pointwise(x, self.conv3, self.bn3, relu=False).amax(dim=1))
+        # Max over points, then ReLU: relu(max(y)) == max(relu(y)) (ReLU is monotone), gradients included,
+        # and it spares a forward and a backward pass over the widest (B, P, 1024) tensor. `max` rather
+        # than `amax`: its backward scatters into the argmax rows, where amax's builds an equality mask
+        # and a tie count over the whole tensor (a quarter of the paper-size step; docs/benchmarks.md).
+        # They differ only on exact ties, which continuous pre-activation features do not have.
+        x = F.relu(pointwise(x, self.conv3, self.bn3, relu=False).max(dim=1).values)
         x = F.relu(self.bn4(self.fc1(x)))
         x = F.relu(self.bn5(self.fc2(x)))
         x = self.fc3(x) + self.identity
