@@ -190,6 +190,28 @@ def test_stn_max_then_relu_matches_relu_then_max(batch_norm):
     assert any(g.abs().sum() > 0 for g in grads[0][1][:2])  # the first layer learns: the check has teeth
 
 
+@pytest.mark.parametrize("bias", [True, False])
+def test_linear_max_over_points_matches_dense(bias):
+    """The fused layer's values and gradients equal F.linear + max, duplicated points (ties) included."""
+    from kdfplus_pl.models.pointnetvlad import linear_max_over_points
+
+    torch.manual_seed(1)
+    x = torch.randn(3, 50, 16)
+    x[:, 10] = x[:, 4]  # padded clouds repeat points: exact ties in the max
+    w, b = torch.randn(32, 16), (torch.randn(32) if bias else None)
+    g = torch.randn(3, 32)
+    results = []
+    for fn in (lambda x, w, b: torch.nn.functional.linear(x, w, b).max(dim=1).values, linear_max_over_points):
+        xs, ws = x.clone().requires_grad_(), w.clone().requires_grad_()
+        bs = b.clone().requires_grad_() if bias else None
+        out = fn(xs, ws, bs)
+        out.backward(g)
+        results.append([out.detach(), xs.grad, ws.grad] + ([bs.grad] if bias else []))
+    for a, c in zip(*results):
+        torch.testing.assert_close(a, c)
+    assert (results[1][1] != 0).any(dim=2).sum() <= 3 * 32  # one point per (cloud, channel) gets a gradient
+
+
 def test_stn_batch_norm_flag():
     with_bn = PointNetVLAD(**SMALL, stn_batch_norm=True)
     without = PointNetVLAD(**SMALL)

@@ -18,7 +18,7 @@ from torch import nn
 
 from kdfplus_pl.models.pooling import GeM, NetVLADLoupe, rows_for_gem
 
-__all__ = ["STN", "PointNetVLAD", "pointwise"]
+__all__ = ["STN", "PointNetVLAD", "linear_max_over_points", "pointwise"]
 
 
 def pointwise(x: torch.Tensor, conv: nn.Module, bn: nn.Module, relu: bool = True) -> torch.Tensor:
@@ -29,6 +29,44 @@ def pointwise(x: torch.Tensor, conv: nn.Module, bn: nn.Module, relu: bool = True
         b, p, c = y.shape
         y = bn(y.reshape(b * p, c)).reshape(b, p, c)
     return F.relu(y) if relu else y
+
+
+class _LinearMaxOverPoints(torch.autograd.Function):
+    """``max_p (x_p Wᵀ) + b``: a per-point linear layer, then the max over the points.
+
+    Same values as ``F.linear(x, W, b).max(dim=1)``, and the same gradients (the max's, which go to one
+    argmax point per channel), without the dense work: only one point per (cloud, channel) receives a
+    gradient, so the backward gathers those B·C_out rows instead of multiplying the mostly-zero
+    (B, P, C_out) gradient with x and W. The bias is added after the max (max(y + b) = max(y) + b), and the
+    (B, P, C_out) output is not kept for the backward. At the paper's sizes this is the STNs' 1024-wide
+    layer: about 70 of a training step's 224 GFLOP, and 512 MB of saved activations (docs/benchmarks.md).
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        values, idx = torch.matmul(x, weight.t()).max(dim=1)  # (B, C_out)
+        ctx.save_for_backward(x, weight, idx)
+        ctx.has_bias = bias is not None
+        return values + bias if bias is not None else values
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight, idx = ctx.saved_tensors
+        b, _, c_in = x.shape
+        where = idx.unsqueeze(-1).expand(b, weight.shape[0], c_in)  # (B, C_out, C_in)
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[1]:
+            grad_w = torch.einsum("bo,boi->oi", grad, torch.gather(x, 1, where))
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_b = grad.sum(0)
+        if ctx.needs_input_grad[0]:
+            grad_x = x.new_zeros(x.shape).scatter_add_(1, where, grad.unsqueeze(-1) * weight.unsqueeze(0))
+        return grad_x, grad_w, grad_b
+
+
+def linear_max_over_points(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``F.linear(x, weight, bias).max(dim=1).values`` for channels-last points ``(B, P, C_in)``, cheaper."""
+    return _LinearMaxOverPoints.apply(x, weight, bias)
 
 
 class STN(nn.Module):
@@ -68,12 +106,12 @@ class STN(nn.Module):
         b = x.shape[0]
         x = pointwise(x, self.conv1, self.bn1)
         x = pointwise(x, self.conv2, self.bn2)
-        # Max over points, then ReLU: relu(max(y)) == max(relu(y)) (ReLU is monotone), gradients included,
-        # and it spares a forward and a backward pass over the widest (B, P, 1024) tensor. `max` rather
-        # than `amax`: its backward scatters into the argmax rows, where amax's builds an equality mask
-        # and a tie count over the whole tensor (a quarter of the paper-size step; docs/benchmarks.md).
-        # They differ only on exact ties, which continuous pre-activation features do not have.
-        x = F.relu(pointwise(x, self.conv3, self.bn3, relu=False).max(dim=1).values)
+        # Max over points, then ReLU: relu(max(y)) == max(relu(y)) (ReLU is monotone), gradients included.
+        if isinstance(self.bn3, nn.Identity):  # InCloud's STN: the fused layer, sparse backward
+            x = F.relu(linear_max_over_points(x, self.conv3.weight.reshape(self.conv3.out_channels, -1),
+                                              self.conv3.bias))
+        else:  # BatchNorm between the layer and the max needs the whole (B, P, C) output
+            x = F.relu(pointwise(x, self.conv3, self.bn3, relu=False).max(dim=1).values)
         x = F.relu(self.bn4(self.fc1(x)))
         x = F.relu(self.bn5(self.fc2(x)))
         x = self.fc3(x) + self.identity

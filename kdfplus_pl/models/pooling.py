@@ -149,7 +149,10 @@ class NetVLADLoupe(nn.Module):
         a_sum = activation.sum(dim=1, keepdim=True)  # (B, 1, K)
         a = a_sum * self.cluster_weights2  # (B, D, K)
 
-        vlad = x.transpose(1, 2) @ activation - a  # (B, D, K)
+        # (Aᵀ x)ᵀ rather than xᵀ A: the same sums, but the backward's gradient for the (B, N, D) features
+        # comes out contiguous, so it adds to the soft-assignment's gradient without a strided copy (at the
+        # paper's sizes a 256 MB transpose-and-add per step; docs/benchmarks.md).
+        vlad = (activation.transpose(1, 2) @ x).transpose(1, 2) - a  # (B, D, K)
         vlad = F.normalize(vlad, p=2, dim=1)  # intra-normalisation per cluster
         vlad = vlad.reshape(b, -1)  # D-major flatten, as in the original
         return F.normalize(vlad, p=2, dim=1)
