@@ -283,3 +283,14 @@ def test_gem_rows_pools_only_the_asked_clouds():
     torch.testing.assert_close(rows["gem"], full["gem"][[1, 3]])
     torch.testing.assert_close(rows["embedding"], full["embedding"])
     assert "gem" not in none and torch.equal(none["embedding"], full["embedding"])
+
+
+def test_fused_stn_layer_under_autocast():
+    """Mixed precision: the fused max layer's backward returns each gradient in its input's dtype."""
+    model = PointNetVLAD(feature_dim=64, num_clusters=4).train()
+    torch.nn.init.normal_(model.stn3d.fc3.weight, std=0.1)  # so the STN trunk gets gradients
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(torch.rand(2, 128, 3))["embedding"]
+    out.float().sum().backward()
+    grad = model.stn3d.conv3.weight.grad
+    assert grad is not None and grad.dtype == torch.float32 and torch.isfinite(grad).all() and grad.abs().sum() > 0

@@ -55,12 +55,16 @@ class _LinearMaxOverPoints(torch.autograd.Function):
         b, _, c_in = x.shape
         where = idx.unsqueeze(-1).expand(b, weight.shape[0], c_in)  # (B, C_out, C_in)
         grad_x = grad_w = grad_b = None
+        # Under autocast x (and the matmul) may be half precision while grad is float32: sum in grad's dtype,
+        # return each gradient in its input's dtype.
         if ctx.needs_input_grad[1]:
-            grad_w = torch.einsum("bo,boi->oi", grad, torch.gather(x, 1, where))
+            rows = torch.gather(x, 1, where).to(grad.dtype)
+            grad_w = torch.einsum("bo,boi->oi", grad, rows).to(weight.dtype)
         if ctx.has_bias and ctx.needs_input_grad[2]:
             grad_b = grad.sum(0)
         if ctx.needs_input_grad[0]:
-            grad_x = x.new_zeros(x.shape).scatter_add_(1, where, grad.unsqueeze(-1) * weight.unsqueeze(0))
+            contrib = grad.unsqueeze(-1) * weight.to(grad.dtype).unsqueeze(0)
+            grad_x = torch.zeros(x.shape, dtype=grad.dtype, device=x.device).scatter_add_(1, where, contrib).to(x.dtype)
         return grad_x, grad_w, grad_b
 
 
