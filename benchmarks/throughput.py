@@ -14,6 +14,7 @@ Any Hydra override of `kdfplus-train` is accepted.
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -36,13 +37,23 @@ def main(overrides: list[str]) -> None:
     store = prepare_domain(domain_configs(cfg)[0], cfg.data)
     module = build_module(cfg)
     batch_size = int(cfg.batch.get("benchmark_size", 32))
-    dm = DomainDataModule(store, 0, batch_start=batch_size, seed=cfg.seed)
+    dm = DomainDataModule(store, 0, batch_start=batch_size, seed=cfg.seed, num_workers=cfg.data.num_workers)
     timer = fit_timed(module, dm)
     total = timer.compute + timer.wait
+    # The loader alone (fetch + collation, no model), for information: how far it outruns training.
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+    t0, clouds = time.perf_counter(), 0
+    for i, batch in enumerate(loader):
+        clouds += len(batch["clouds"])
+        if i == 40:
+            break
+    loader_rate = clouds / (time.perf_counter() - t0)
     print(
         f"backbone={cfg.backbone.name} points={store.num_points} batch={batch_size} threads={torch.get_num_threads()}: "
         f"{timer.clouds / total:.1f} clouds/s, data wait {100 * timer.wait / total:.1f}% of step time "
-        f"({timer.steps} timed steps)"
+        f"({timer.steps} timed steps); the loader alone: {loader_rate:.0f} clouds/s "
+        f"(num_workers={cfg.data.num_workers})"
     )
 
 
