@@ -41,10 +41,11 @@ bench: setup  ## print training throughput, neighbour-search and backbone ratios
 	$(BIN)/python benchmarks/neighbour_search.py
 	$(BIN)/python benchmarks/backbones.py
 
-results: setup  ## the tables of docs/results.md: methods × seeds and the ablations (about 4 min a run)
+results: setup  ## the tables of docs/results.md: methods × seeds, then Table V's rows on MinkLoc3D (whose runs take about 3x as long on a CPU)
 	set -e; for m in $(RESULT_METHODS); do for s in $(RESULT_SEEDS); do \
 	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results method=$$m seed=$$s; done; done
-	set -e; for m in $(RESULT_ABLATIONS); do WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results method=$$m seed=0; done
+	set -e; for m in kdf_plus $(RESULT_ABLATIONS); do \
+	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results backbone=minkloc3d method=$$m seed=0; done
 	$(BIN)/kdfplus-report --collect docs/results outputs/results/*/results.json
 
 clean:  ## remove outputs and prepared data (not the venv)
