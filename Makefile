@@ -29,7 +29,7 @@ setup: $(BIN)/kdfplus-train  ## create .venv with the package and its test tools
 # on the same settings (docs/benchmark.md calibrates the benchmark on it).
 METHOD ?= kdf_plus
 
-demo: setup  ## run the main job: KDF+ on the 4-step synthetic protocol (about 11 min on 2 cores + 1-2 min generation)
+demo: setup  ## run the main job: KDF+ on the 4-step synthetic protocol (about 8 min on 2 cores, generation included)
 	WANDB_MODE=$${WANDB_MODE:-disabled} $(BIN)/kdfplus-train experiment=demo method=$(METHOD)
 
 test: setup  ## run the test suite

@@ -436,8 +436,9 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
 def peak_memory_mb() -> dict[str, float]:
     """Peak resident memory of this process and of its largest finished child (data workers, generation)."""
     import resource
+    import sys
 
-    kb = 1024.0  # Linux reports ru_maxrss in kilobytes
+    kb = 1024.0**2 if sys.platform == "darwin" else 1024.0  # ru_maxrss: bytes on macOS, kilobytes on Linux
     return {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / kb,
             "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / kb}
 

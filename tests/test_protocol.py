@@ -38,6 +38,10 @@ def test_results_json(full_run):
     assert "forgetting_common" in res
     assert res["method"] == "finetune" and res["backbone"] == "pointnetvlad_small" and res["seed"] == 0
     assert res["config"]["optim"]["lr"] == 1e-4  # the paper's training settings are the defaults
+    import resource
+
+    ceiling = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # this process's peak so far, MB
+    assert 50 < res["peak_rss_mb"] <= ceiling + 1  # the run's peak memory, in MB
     from pathlib import Path
 
     png = Path(summary["run_dir"]) / "recall_matrix.png"
