@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import statistics
 import time
 
 import lightning as L
@@ -44,3 +45,15 @@ def fit_timed(module, datamodule, steps: int = 12, warmup: int = 2) -> StepTimer
                         callbacks=[timer])
     trainer.fit(module, datamodule=datamodule)
     return timer
+
+
+def median_time(fn, repeats: int, warmup: bool = True) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` calls, after one untimed call (allocator, caches)."""
+    if warmup:
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)

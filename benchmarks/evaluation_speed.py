@@ -15,14 +15,17 @@ runs) is timed on the same arrays, split into 4 runs, for information.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from kdfplus_pl.data.tuples import neighbours_within
 from kdfplus_pl.metrics import _hit_counts, multi_session_recall, recall_at_k
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _timing import median_time  # noqa: E402
 
 
 def bare_torch(q: torch.Tensor, db: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
@@ -34,16 +37,6 @@ def set_hit_count(neighbours: np.ndarray, positives) -> int:
     """The hit test as first written, one Python set per query (the "before" of docs/benchmarks.md)."""
     sets = [set(np.asarray(p).tolist()) for p in positives]
     return sum(1 for row, pos in zip(neighbours.tolist(), sets) if row[0] in pos)
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def main(argv=None) -> None:

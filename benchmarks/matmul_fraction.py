@@ -15,13 +15,18 @@ on a large square matmul (the best of a few sizes). Target: at least 0.35 of it.
 from __future__ import annotations
 
 import argparse
-import statistics
+import contextlib
+import sys
 import time
+from pathlib import Path
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from kdfplus_pl.models.pointnetvlad import PointNetVLAD
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _timing import median_time  # noqa: E402
 
 
 def gemm_gflops(reps: int = 5) -> tuple[float, int]:
@@ -54,6 +59,19 @@ def published_stn_forward(self, x: torch.Tensor) -> torch.Tensor:
     return (self.fc3(x) + self.identity).view(b, self.k, self.k)
 
 
+@contextlib.contextmanager
+def published_stn():
+    """Run every STN as first written, for the FLOP count of the workload and the "before" timing."""
+    from kdfplus_pl.models.pointnetvlad import STN
+
+    current = STN.forward
+    STN.forward = published_stn_forward
+    try:
+        yield
+    finally:
+        STN.forward = current
+
+
 def step(model: torch.nn.Module, opt: torch.optim.Optimizer, clouds: torch.Tensor) -> None:
     opt.zero_grad(set_to_none=True)
     # A stand-in for the triplet loss: the arithmetic that matters is the backbone's, forward and backward.
@@ -77,41 +95,20 @@ def main(argv=None) -> None:
     opt = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=1e-3)
     clouds = torch.rand(args.batch, args.points, 3) * 2 - 1
 
-    from kdfplus_pl.models.pointnetvlad import STN
-
-    current = STN.forward
-    STN.forward = published_stn_forward  # the workload, counted on the straightforward formulation
-    with FlopCounterMode(display=False) as counter:
+    with published_stn(), FlopCounterMode(display=False) as counter:  # the workload, as published
         step(model, opt, clouds)
-    STN.forward = current
     flops = counter.get_total_flops()
     with FlopCounterMode(display=False) as counter:
         step(model, opt, clouds)
     flops_now = counter.get_total_flops()
 
-    step(model, opt, clouds)  # warm-up: allocator and caches
     gemm, n = gemm_gflops()
-    times = []
-    for _ in range(args.reps):
-        t = time.perf_counter()
-        step(model, opt, clouds)
-        times.append(time.perf_counter() - t)
-    t_step = statistics.median(times)
+    t_step = median_time(lambda: step(model, opt, clouds), args.reps)
     gemm_after, _ = gemm_gflops()  # measured on both sides of the step times: the machine drifts
     gemm = max(gemm, gemm_after)
-
     if args.before:
-        STN.forward = published_stn_forward
-        try:
-            step(model, opt, clouds)
-            before = []
-            for _ in range(args.reps):
-                t = time.perf_counter()
-                step(model, opt, clouds)
-                before.append(time.perf_counter() - t)
-        finally:
-            STN.forward = current
-        t_before = statistics.median(before)
+        with published_stn():
+            t_before = median_time(lambda: step(model, opt, clouds), args.reps)
 
     rate = flops / t_step / 1e9
     print(f"PointNetVLAD (published sizes), {args.batch} clouds x {args.points} points, "
