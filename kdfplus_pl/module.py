@@ -153,7 +153,8 @@ class ContinualLPRModule(L.LightningModule):
         out = self.backbone(clouds, gem_rows=cur_idx if self.loss_head is not None else False)
         pos_mask, neg_mask = geometric_masks(batch)
         pr = self.criterion(out["embedding"][cur_idx], pos_mask[cur_idx][:, cur_idx], neg_mask[cur_idx][:, cur_idx])
-        out.update(triplet=pr, current_index=cur_idx, memory_index=mem_idx, pos_mask=pos_mask, neg_mask=neg_mask)
+        out.update(triplet=pr, current_index=cur_idx, memory_index=mem_idx, pos_mask=pos_mask, neg_mask=neg_mask,
+                   clouds=clouds)
         terms: dict[str, torch.Tensor] = {"pr": pr.loss}
         if self.loss_head is not None:
             pred = self.loss_head(out["gem"])
@@ -170,7 +171,10 @@ class ContinualLPRModule(L.LightningModule):
             terms.update(part.loss(self, batch, out))
         # A part may replace the plain sum by its own combination (MICL: uncertainty weighting); at most one.
         combiners = [p for p in self.parts if p.combines_terms]
-        total = combiners[0].combine(terms) if combiners else torch.stack(list(terms.values())).sum()
+        # A part may take L_PR's place in the total (CCL's contrastive objective); L_PR is still logged and
+        # still drives the batch expansion.
+        summed = {k: v for k, v in terms.items() if k != "pr" or not self.method.replaces_pr}
+        total = combiners[0].combine(summed) if combiners else torch.stack(list(summed.values())).sum()
         if self._skip_nonfinite(total, terms):
             return None  # Lightning then skips this batch's backward pass and optimizer step
         stats = {

@@ -8,8 +8,14 @@ code: self-similarity becomes logit 0 and still takes part in the softmax), T = 
 L = λ_e · KL(q ‖ p) (batchmean), λ_e = λ · InCloud's sigmoid relaxation (γ = 10).
 
 The projector belongs to the part (``build_modules``): the module registers it, so it is optimised,
-checkpointed and moved with the model. CCL's MoCo contrastive loss and feature bank are not built
-(docs/baselines.md): our L_PR stays the batch-hard triplet, so the projector learns only through L_KD.
+checkpointed and moved with the model. By default L_PR stays the batch-hard triplet, so the projector learns
+only through L_KD; ``contrastive.enabled=true`` adds CCL's MoCo objective on the projector
+(:mod:`kdfplus_pl.methods.moco`), which by default also takes the triplet's place in the total, as in CCL.
+
+``teacher_bn``: how the teacher's projector normalises. ``running`` (the default: the teacher is in eval mode
+throughout) uses the snapshot's running statistics; ``batch`` uses the memory batch's own statistics, as the
+student's projector does in training, so that the KL is zero at equal weights (CCL's old model, InCloud-derived,
+runs in train mode).
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from torch import nn
 
 from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.methods.base import MethodPart, register_part
+from kdfplus_pl.methods.moco import ContrastiveBank
 from kdfplus_pl.methods.structure import RelaxedWeight
 
 
@@ -38,10 +45,14 @@ class Projector(nn.Module):
 
 
 def frozen_copy(module: nn.Module) -> nn.Module:
-    """A frozen eval-mode snapshot (the teacher's projector)."""
+    """A frozen eval-mode snapshot (the teacher's projector). Its BatchNorm momentum is 0, so running it in
+    train mode (``teacher_bn=batch``) normalises by the batch without ever moving the saved statistics."""
     snap = copy.deepcopy(module)
     for p in snap.parameters():
         p.requires_grad_(False)
+    for m in snap.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.momentum = 0.0
     return snap.eval()
 
 
@@ -57,10 +68,14 @@ def distribution_kd(z: torch.Tensor, z_old: torch.Tensor, temperature: float = 0
 class ProjectorPart(MethodPart):
     """A part owning a trainable projector and, from domain 1 on, its frozen domain-start snapshot."""
 
-    def __init__(self, proj_dim: int = 128):
+    def __init__(self, proj_dim: int = 128, teacher_bn: str = "running"):
         if proj_dim < 1:
             raise ConfigError(f"method.distill.proj_dim={proj_dim} must be >= 1 (CCL / MICL: 128).")
+        if teacher_bn not in ("running", "batch"):
+            raise ConfigError(f"method.distill.teacher_bn={teacher_bn!r}: choose 'batch' (the memory batch's own "
+                              "statistics, as the student) or 'running' (the snapshot's, eval mode).")
         self.proj_dim = int(proj_dim)
+        self.teacher_bn = teacher_bn
         self.projector: Projector | None = None
         self.teacher_projector: Projector | None = None  # not registered: re-snapshotted at every domain start
 
@@ -76,7 +91,8 @@ class ProjectorPart(MethodPart):
             self.teacher_projector = frozen_copy(self.projector)
 
     def teacher_project(self, emb: torch.Tensor) -> torch.Tensor:
-        tp = self.teacher_projector.to(emb.device).eval()  # the module's train() does not reach it
+        # The module's train() does not reach the snapshot: its mode is set here, every call.
+        tp = self.teacher_projector.to(emb.device).train(self.teacher_bn == "batch" and len(emb) >= 2)
         with torch.no_grad():
             return tp(emb)
 
@@ -87,8 +103,17 @@ class DistributionDistillation(RelaxedWeight, ProjectorPart):
     needs_memory = True
 
     def __init__(self, weight: float = 1.0, temperature: float = 0.1, adjust_weight: bool = True, gamma: float = 10.0,
-                 epochs: int | None = None, proj_dim: int = 128):
-        super().__init__(proj_dim)
+                 epochs: int | None = None, proj_dim: int = 128, teacher_bn: str = "running",
+                 contrastive: dict | None = None):
+        super().__init__(proj_dim, teacher_bn)
+        con = dict(contrastive or {})
+        try:
+            self.contrastive = ContrastiveBank(**con) if con.pop("enabled", False) else None
+        except TypeError as err:  # a misspelt key
+            raise ConfigError(f"method.distill.contrastive: {err}. Keys: enabled, weight, temperature, "
+                              "num_negatives, momentum, replace_pr.") from None
+        # CCL's L_con replaces the triplet in the total (the module still computes and logs it).
+        self.replaces_pr = self.contrastive is not None and self.contrastive.replace_pr
         if weight < 0:
             raise ConfigError(f"method.distill.weight={weight} must be >= 0 (CCL: 1).")
         if temperature <= 0:
@@ -99,12 +124,32 @@ class DistributionDistillation(RelaxedWeight, ProjectorPart):
         self.adjust_weight = bool(adjust_weight)
         self.epochs = None if epochs is None else int(epochs)
 
+    def on_domain_start(self, module, domain_id: int) -> None:
+        super().on_domain_start(module, domain_id)
+        if self.contrastive is not None:
+            self.contrastive.on_domain_start(module, self.projector)
+
+    def state_dict(self) -> dict:
+        return {"contrastive": self.contrastive.state_dict()} if self.contrastive is not None else {}
+
+    def load_state_dict(self, state: dict) -> None:
+        if self.contrastive is not None:
+            self.contrastive.load_state_dict(state.get("contrastive", {}))
+
     def loss(self, module, batch, out):
+        terms = {}
+        if self.contrastive is not None:
+            con = self.contrastive.loss(module, self.projector, batch, out, out["clouds"])
+            if con is not None:
+                terms["contrastive"] = con
+        return terms | self.distribution_loss(module, out)
+
+    def distribution_loss(self, module, out):
         mem = out["memory_index"]
         old = out.get("teacher_memory")
         # BatchNorm in train mode needs 2 rows; a softmax over one row is trivially 0 anyway.
         if mem.numel() < 2 or old is None or self.teacher_projector is None:
-            if len(out["embedding"]) >= 2 and self.projector.training:
+            if len(out["embedding"]) >= 2 and self.projector.training and self.contrastive is None:
                 # No L_KD yet (domain 0), and without CCL's contrastive loss nothing else runs the projector: track
                 # its BatchNorm statistics anyway, else the eval-mode snapshot normalises with the initial (0, 1).
                 with torch.no_grad():

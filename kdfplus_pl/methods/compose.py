@@ -49,6 +49,10 @@ class Method:
         return any(p.needs_teacher for p in self.parts)
 
     @property
+    def replaces_pr(self) -> bool:
+        return any(getattr(p, "replaces_pr", False) for p in self.parts)
+
+    @property
     def teacher_on_current(self) -> bool:
         return any(getattr(p, "needs_teacher_on_current", False) for p in self.parts)
 
