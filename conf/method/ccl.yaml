@@ -1,8 +1,8 @@
 # CCL (Cui et al., RA-L 2023): distribution-based distillation on the memory samples' projector outputs
 # (KL between the rows of the teacher's and the student's similarity softmax, T = 0.1, InCloud's sigmoid
 # relaxation), "Sample ER" (individual memory clouds, as many as the current batch), InCloud's memory
-# with random sampling. CCL's MoCo contrastive loss / feature bank is not built: L_PR stays the batch-hard
-# triplet. docs/baselines.md.
+# with random sampling. L_PR stays the batch-hard triplet; CCL's MoCo contrastive objective is the option
+# `contrastive` (method=ccl_contrastive). docs/baselines.md.
 name: ccl
 distill:
   name: distribution
@@ -12,6 +12,9 @@ distill:
   gamma: 10.0
   epochs: null              # null: trainer.max_epochs
   proj_dim: 128             # projector: Linear(D→D, no bias)–BN–ReLU–Linear(D→128)
+  teacher_bn: running       # the teacher projector's BatchNorm: its snapshot's statistics (eval), or `batch`
+  contrastive:
+    enabled: false          # CCL's MoCo objective on the projector: method=ccl_contrastive
 pr_on: current              # memory samples serve L_KD only
 sampling: random
 sampling_floor: 0.01
