@@ -150,7 +150,11 @@ class ContinualLPRModule(L.LightningModule):
         if self.method.pr_on == "all":
             cur_idx = torch.arange(len(clouds), device=clouds.device)
         # The head's GeM feature only for the clouds it reads (the current ones), none without a head.
-        out = self.backbone(clouds, gem_rows=cur_idx if self.loss_head is not None else False)
+        gem_rows = cur_idx if self.loss_head is not None else False
+        if self.method.memory_forward == "separate" and mem_idx.numel() and cur_idx.numel() < len(clouds):
+            out = self._forward_separately(clouds, cur_idx, mem_idx, gem_rows)
+        else:
+            out = self.backbone(clouds, gem_rows=gem_rows)
         pos_mask, neg_mask = geometric_masks(batch)
         pr = self.criterion(out["embedding"][cur_idx], pos_mask[cur_idx][:, cur_idx], neg_mask[cur_idx][:, cur_idx])
         out.update(triplet=pr, current_index=cur_idx, memory_index=mem_idx, pos_mask=pos_mask, neg_mask=neg_mask,
@@ -193,6 +197,22 @@ class ContinualLPRModule(L.LightningModule):
         if self.protocol_loggers and self.global_step % self.log_every_n_steps == 0 and not self.trainer.fast_dev_run:
             self.log_protocol({k: float(v) for k, v in stats.items()} | {"lr": self.optimizers().param_groups[0]["lr"]})
         return {"loss": total, "num_triplets": pr.num_triplets, "num_nonzero": pr.num_nonzero}
+
+    def _forward_separately(self, clouds, cur_idx, mem_idx, gem_rows) -> dict[str, torch.Tensor]:
+        """Current and memory clouds in two forward passes, so BatchNorm normalises each by its own batch.
+
+        Why (docs/baselines.md, CCL): where memory samples carry no embedding-level loss, one joint pass lets a
+        scale-sensitive L_PR cheat through BatchNorm's batch statistics: the unit variance that BatchNorm
+        imposes can be put into the memory-vs-current gap, and the current descriptors shrink together
+        towards the triplet's collapse value (the margin). Rows come back in the batch's order."""
+        cur = self.backbone(clouds[cur_idx], gem_rows=False if gem_rows is False else True)
+        mem = self.backbone(clouds[mem_idx], gem_rows=False)
+        emb = cur["embedding"].new_empty((len(clouds), cur["embedding"].shape[1]))
+        emb = emb.index_put((cur_idx,), cur["embedding"]).index_put((mem_idx,), mem["embedding"])
+        out = {"embedding": emb}
+        if gem_rows is not False:
+            out["gem"] = cur["gem"]  # gem_rows is cur_idx: the current clouds, in their order
+        return out
 
     def _skip_nonfinite(self, total: torch.Tensor, terms: dict[str, torch.Tensor]) -> bool:
         """A NaN / infinite loss: skip the step and count it; after ``max_nonfinite_steps`` in a row, stop

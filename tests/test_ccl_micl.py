@@ -232,3 +232,35 @@ def test_preset_runs_the_tiny_protocol(compose_cfg, tiny_stores, tmp_path, name)
         assert any(r.get("loss/mi_new") and float(r["domain"]) == 0 for r in rows)  # L_new needs no memory
         sig = [float(r["micl/sigma_0"]) for r in rows if r.get("micl/sigma_0")]
         assert sig and sig[-1] != 1.0  # σ is trained
+
+
+# ------------------------------------------------------------------- memory_forward=separate (ccl)
+def test_separate_forward_normalises_memory_alone_and_keeps_the_batch_order():
+    from kdfplus_pl.models.pointnetvlad import PointNetVLAD
+    from kdfplus_pl.module import ContinualLPRModule
+
+    torch.manual_seed(0)
+    net = PointNetVLAD(feature_dim=32, num_clusters=4)
+    module = ContinualLPRModule(net).train()
+    x = torch.rand(6, 64, 3)
+    cur, mem = torch.tensor([0, 1, 4, 5]), torch.tensor([2, 3])
+    out = module._forward_separately(x, cur, mem, cur)
+    a, b = net(x[cur], gem_rows=True), net(x[mem], gem_rows=False)
+    assert torch.allclose(out["embedding"][cur], a["embedding"]) and torch.allclose(out["embedding"][mem], b["embedding"])
+    assert torch.allclose(out["gem"], a["gem"])
+    # In train mode BatchNorm sees each part alone: the current rows differ from those of one joint pass.
+    assert not torch.allclose(net(x)["embedding"][cur], a["embedding"], atol=1e-4)
+    out["embedding"].sum().backward()  # gradients reach the backbone through both passes
+    assert all(p.grad is not None for p in net.parameters() if p.requires_grad)
+
+
+def test_memory_forward_is_checked(compose_cfg):
+    from kdfplus_pl.errors import ConfigError
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_container(compose_cfg("method=ccl").method, resolve=True)
+    assert build_method(cfg).memory_forward == "separate"
+    with pytest.raises(ConfigError, match="memory_forward"):
+        build_method(cfg | {"memory_forward": "split"})
+    with pytest.raises(ConfigError, match="pr_on=current"):
+        build_method(cfg | {"pr_on": "all"})

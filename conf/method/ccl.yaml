@@ -16,6 +16,7 @@ distill:
   contrastive:
     enabled: false          # CCL's MoCo objective on the projector: method=ccl_contrastive
 pr_on: current              # memory samples serve L_KD only
+memory_forward: separate    # our adaptation's triplet needs its own BatchNorm batch (docs/baselines.md, CCL)
 sampling: random
 sampling_floor: 0.01
 replay: sample_er

@@ -39,6 +39,7 @@ class Method:
     sampling_floor: float = 0.01
     loss_head: dict[str, Any] | None = None
     pr_on: str = "current"  # which samples L_PR sees: current (the paper) or all (InCloud's trainer)
+    memory_forward: str = "joint"  # one forward pass over current + memory, or one each (separate BatchNorm)
 
     @property
     def uses_memory(self) -> bool:
@@ -108,8 +109,15 @@ def build_method(cfg: dict[str, Any]) -> Method:
     pr_on = cfg.get("pr_on") or "current"
     if pr_on not in ("current", "all"):
         raise ConfigError(f"{where}: pr_on={pr_on!r}: choose 'current' (the paper) or 'all' (InCloud).")
+    memory_forward = cfg.get("memory_forward") or "joint"
+    if memory_forward not in ("joint", "separate"):
+        raise ConfigError(f"{where}: memory_forward={memory_forward!r}: choose 'joint' (one forward pass over the "
+                          "current and memory clouds) or 'separate' (one each, so BatchNorm normalises each alone).")
+    if memory_forward == "separate" and pr_on != "current":
+        raise ConfigError(f"{where}: memory_forward=separate needs pr_on=current (L_PR on the current clouds).")
     floor = float(cfg.get("sampling_floor", 0.01))
     if floor < 0:
         raise ConfigError(f"{where}: sampling_floor={floor} must be >= 0.")
     return Method(name=name, parts=parts, replay=replay, memory_policy=policy, num_pairs=num_pairs,
-                  sampling=sampling, sampling_floor=floor, loss_head=dict(head) if head else None, pr_on=pr_on)
+                  sampling=sampling, sampling_floor=floor, loss_head=dict(head) if head else None, pr_on=pr_on,
+                  memory_forward=memory_forward)
