@@ -10,9 +10,13 @@ TORCH  ?= torch==2.13.0
 
 .PHONY: help setup demo test bench results clean
 
-RESULT_METHODS   ?= finetune kdf kdf_plus
+RESULT_METHODS   ?= finetune lwf ewc incloud ccl micl kdf kdf_plus incloud_plus micl_plus ccl_contrastive
 RESULT_SEEDS     ?= 0 1 2
 RESULT_ABLATIONS ?= kdf_plus_random_sampling kdf_plus_no_rehearsal kdf_plus_mix kdf_plus_max_replacement
+# Table V's backbone: the paper's MinkLoc3D (about 3x slower on a CPU); docs/results.md's rows ran on
+# pointnetvlad_small (`make results ABLATION_BACKBONE=pointnetvlad_small`), over the same seeds.
+ABLATION_BACKBONE ?= minkloc3d
+ABLATION_SEEDS   ?= 0
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/'
@@ -41,11 +45,11 @@ bench: setup  ## print training throughput, neighbour-search and backbone ratios
 	$(BIN)/python benchmarks/neighbour_search.py
 	$(BIN)/python benchmarks/backbones.py
 
-results: setup  ## the tables of docs/results.md: methods × seeds, then Table V's rows on MinkLoc3D (whose runs take about 3x as long on a CPU)
+results: setup  ## the tables of docs/results.md: every method × seeds, then Table V's rows (on MinkLoc3D unless ABLATION_BACKBONE says otherwise)
 	set -e; for m in $(RESULT_METHODS); do for s in $(RESULT_SEEDS); do \
 	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results method=$$m seed=$$s; done; done
-	set -e; for m in kdf_plus $(RESULT_ABLATIONS); do \
-	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results backbone=minkloc3d method=$$m seed=0; done
+	set -e; for m in kdf_plus $(RESULT_ABLATIONS); do for s in $(ABLATION_SEEDS); do \
+	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results backbone=$(ABLATION_BACKBONE) method=$$m seed=$$s; done; done
 	$(BIN)/kdfplus-report --collect docs/results outputs/results/*/results.json
 
 clean:  ## remove outputs and prepared data (not the venv)

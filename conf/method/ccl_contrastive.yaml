@@ -6,6 +6,9 @@ defaults:
   - _self_
 
 name: ccl_contrastive
+# One joint forward pass, as CCL's code: L_con on normalised projections is scale-free, so the BatchNorm shortcut
+# that the triplet takes under `ccl` (docs/baselines.md) does not pay here.
+memory_forward: joint
 distill:
   contrastive:
     enabled: true
