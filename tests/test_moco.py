@@ -113,3 +113,36 @@ def test_bank_holds_the_domain_then_the_memory_and_updates_the_batch_slots():
     bank.bank = torch.zeros(14, 2)
     batch = {"index": torch.tensor([3, 7, 1, 2]), "is_memory": torch.tensor([False, False, True, True])}
     assert bank.slots(batch, torch.arange(4)).tolist() == [3, 7, 11, 12]
+
+
+def test_mid_epoch_resume_continues_with_the_same_bank_and_key_encoder(compose_cfg, tiny_stores, tmp_path):
+    import lightning as L
+
+    from kdfplus_pl.callbacks import BatchExpansion
+    from kdfplus_pl.data.datamodule import DomainDataModule
+    from kdfplus_pl.protocol import build_module
+
+    cfg = compose_cfg("method=ccl_contrastive", *TINY_MEM, "method.distill.contrastive.num_negatives=8")
+
+    def fit(root, ckpt_path=None):
+        L.seed_everything(0, verbose=False)
+        module = build_module(cfg)
+        for part in module.parts:
+            part.on_domain_start(module, 0)  # the protocol's call before fit
+        dm = DomainDataModule(tiny_stores[0], 0, batch_start=16, seed=0)
+        ckpt = L.pytorch.callbacks.ModelCheckpoint(dirpath=root, every_n_train_steps=2, save_top_k=-1,
+                                                   filename="{step}")
+        trainer = L.Trainer(max_epochs=1, limit_train_batches=4, accelerator="cpu", logger=False,
+                            enable_progress_bar=False, enable_model_summary=False,
+                            reload_dataloaders_every_n_epochs=1, callbacks=[BatchExpansion(dm.sampler), ckpt])
+        trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
+        return module
+
+    full = fit(tmp_path / "a")
+    resumed = fit(tmp_path / "b", ckpt_path=str(tmp_path / "a" / "step=2.ckpt"))
+    a, b = full.parts[0].contrastive, resumed.parts[0].contrastive
+    assert a.bank is not None and torch.equal(a.bank, b.bank)
+    for (k, x), y in zip(a.key_encoder.state_dict().items(), b.key_encoder.state_dict().values()):
+        assert torch.equal(x, y), k
+    for (k, x), y in zip(full.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(x, y), k

@@ -135,7 +135,11 @@ class ContrastiveBank:
             return None
         if self.bank is None:
             self.fill(module)
-        enc = self.key_encoder
+        # After a resume the bank and the encoder come from a checkpoint (on the CPU); the mode is MoCo's.
+        dev = module.device
+        self.bank, self.bank_domain, self.bank_positions = (t.to(dev) for t in (self.bank, self.bank_domain,
+                                                                               self.bank_positions))
+        enc = self.key_encoder.to(dev).train()
         enc.momentum_update(module.backbone, projector, self.momentum)
         keys = enc(clouds[rows])
         partner, valid = partner_index(out["pos_mask"][rows][:, rows])
