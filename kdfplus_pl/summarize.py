@@ -3,6 +3,7 @@
     kdfplus-report outputs/results/*/results.json                 # print the markdown tables
     kdfplus-report --collect docs/results outputs/results/*/results.json   # also keep trimmed copies
     kdfplus-report docs/results/*.json --csv table.csv --figures docs/figures   # CSV + Fig. 1 / Fig. 3 PNGs
+    kdfplus-report --collect docs/results/omega --tag _w0.01 RUN/results.json  # a variant of one preset
 
 Tables: the per-run detail (one row per method and backbone) and the paper's Table II layout (methods ×
 backbones, mR@1 ↑ and F ↓, and an overall mean over backbones; best in bold).
@@ -31,6 +32,7 @@ def trim(result: dict[str, Any]) -> dict[str, Any]:
         "num_points": ((cfg.get("data") or {}).get("preprocess") or {}).get("num_points"),
         "preset": (cfg.get("data") or {}).get("preset"),
         "lr": (cfg.get("optim") or {}).get("lr"),
+        "rehearsal_weight": ((cfg.get("method") or {}).get("rehearsal") or {}).get("weight"),
     }
     return out
 
@@ -130,6 +132,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("files", nargs="+", help="results.json files")
     ap.add_argument("--collect", help="folder to keep trimmed copies in (named method-backbone-seedN.json)")
+    ap.add_argument("--tag", help="appended to each run's method name, to keep variants of one preset apart "
+                                  "(e.g. --tag _w0.01 for a run with method.rehearsal.weight=0.01)")
     ap.add_argument("--csv", help="also write the Table II layout as CSV here")
     ap.add_argument("--figures", help="folder for the heat-map grid and the first-domain curves (PNG)")
     args = ap.parse_args(argv)
@@ -137,6 +141,8 @@ def main(argv: list[str] | None = None) -> None:
     for f in args.files:
         r = json.loads(Path(f).read_text())
         results.append(trim(r) if "config" in r else r)
+        if args.tag:
+            results[-1]["method"] = f"{results[-1]['method']}{args.tag}"
     if args.collect:
         out = Path(args.collect)
         out.mkdir(parents=True, exist_ok=True)

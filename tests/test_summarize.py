@@ -26,6 +26,22 @@ def test_collect_writes_trimmed_copies(tmp_path, capsys):
     assert "| kdf | pnv | 1 | 45.00 |" in capsys.readouterr().out
 
 
+def test_tag_keeps_variants_of_one_preset_apart(tmp_path, capsys):
+    files = []
+    for w in (0.01, 0.5):
+        r = _result("kdf_plus", 0, 50.0 + 10 * w, 1.0)
+        r["config"]["method"] = {"rehearsal": {"weight": w}}
+        (tmp_path / f"{w}").mkdir()
+        files.append(tmp_path / f"{w}" / "results.json")
+        files[-1].write_text(json.dumps(r))
+    for w, f in zip((0.01, 0.5), files):
+        main([str(f), "--collect", str(tmp_path / "kept"), "--tag", f"_w{w}"])
+    kept = {p.name: json.loads(p.read_text()) for p in (tmp_path / "kept").iterdir()}
+    assert sorted(kept) == ["kdf_plus_w0.01-pnv-seed0.json", "kdf_plus_w0.5-pnv-seed0.json"]
+    assert kept["kdf_plus_w0.5-pnv-seed0.json"]["settings"]["rehearsal_weight"] == 0.5
+    assert "| kdf_plus_w0.5 | pnv | 1 | 55.00 |" in capsys.readouterr().out
+
+
 def test_paper_layout_bold_best_csv_and_figures(tmp_path, capsys):
     files = []
     for i, (m, b, mr, f) in enumerate([("kdf_plus", "pnv", 60.0, 1.0), ("finetune", "pnv", 50.0, 8.0),
