@@ -12,8 +12,13 @@ engine that imports (the pure-PyTorch one always; spconv when ``spconv-cu12x`` i
    domain 2 trains with the teacher, experience replay, ranking distillation and rehearsal —
    timed per step after warm-up: clouds/s, peak GPU memory.
 
-    python benchmarks/gpu_check.py                 # both engines, 16 steps per domain
-    python benchmarks/gpu_check.py --steps 30 --batch 64 --engines torch
+Then, for the dense backbone (issue 10's GPU part): a training step of PointNetVLAD as published
+(16 clouds of 4096 points) in fp32, under bf16 autocast (Lightning's ``bf16-mixed``), and each of those
+through ``torch.compile``: step time, the speed-up against fp32 eager, the first step's time (the
+compile), peak memory, and the descriptors' largest relative difference from fp32.
+
+    python benchmarks/gpu_check.py                 # both engines, 16 steps per domain, then the dense check
+    python benchmarks/gpu_check.py --steps 30 --batch 64 --engines torch --no-compile
 
 Record the figures and the card in docs/benchmarks.md.
 """
@@ -36,7 +41,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).parent))
 
-from _timing import StepTimer  # noqa: E402
+from _timing import StepTimer, median_time  # noqa: E402
 
 from kdfplus_pl.callbacks import MemoryUpdate  # noqa: E402
 from kdfplus_pl.data.datamodule import DomainDataModule  # noqa: E402
@@ -45,6 +50,7 @@ from kdfplus_pl.data.prepare import prepare_domain  # noqa: E402
 from kdfplus_pl.memory.buffer import MemoryBuffer  # noqa: E402
 from kdfplus_pl.methods.compose import build_method  # noqa: E402
 from kdfplus_pl.models.minkloc3d import MinkLoc3D  # noqa: E402
+from kdfplus_pl.models.pointnetvlad import PointNetVLAD  # noqa: E402
 from kdfplus_pl.models.sparse import set_engine, spconv_available  # noqa: E402
 from kdfplus_pl.module import ContinualLPRModule  # noqa: E402
 
@@ -111,6 +117,54 @@ def kdf_plus_run(engine: str, stores, device: torch.device, steps: int, batch: i
     return out
 
 
+def dense_check(device: torch.device, batch: int, num_points: int, steps: int, compile_: bool,
+                small: bool) -> list[str]:
+    """PointNetVLAD's training step: fp32 eager, bf16 autocast, and each through torch.compile."""
+    variants = [("fp32", False, None), ("bf16-mixed", False, torch.bfloat16)]
+    if compile_:
+        variants += [("fp32 + compile", True, None), ("bf16-mixed + compile", True, torch.bfloat16)]
+    gen = torch.Generator().manual_seed(0)
+    clouds = (torch.rand(batch, num_points, 3, generator=gen) * 2 - 1).to(device)
+    lines, base = [], None
+    for name, compiled, dtype in variants:
+        torch.manual_seed(0)
+        net = (PointNetVLAD(feature_dim=64, num_clusters=4) if small else PointNetVLAD()).to(device)
+        opt = torch.optim.Adam(net.parameters(), lr=1e-4)
+        fwd = torch.compile(net) if compiled else net
+        net.eval()
+        with torch.no_grad():
+            ref = net(clouds, gem_rows=False)["embedding"].float()
+            with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+                got = fwd(clouds, gem_rows=False)["embedding"].float()
+        diff = float(((ref - got).norm(dim=1) / ref.norm(dim=1)).max())
+        net.train()
+
+        def step():
+            opt.zero_grad(set_to_none=True)
+            with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+                emb = fwd(clouds, gem_rows=False)["embedding"]
+            emb.float().square().mean().backward()
+            opt.step()
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        try:
+            t = time.perf_counter()
+            step()
+            first = time.perf_counter() - t
+            sec = median_time(step, steps, warmup=False)
+        except Exception as err:  # a compile failure is a finding, not the end of the check
+            lines.append(f"dense {name}: failed ({type(err).__name__}: {str(err).splitlines()[0][:200]})")
+            continue
+        base = base or sec
+        peak = f", peak {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB" if device.type == "cuda" else ""
+        lines.append(f"dense {name}: step {sec:.4f} s, {batch / sec:.1f} clouds/s, speed-up {base / sec:.2f}x "
+                     f"vs fp32 eager, first step {first:.1f} s{peak}, descriptor difference {diff:.1e}")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description="GPU check of the sparse backbones and KDF+ training speed")
     ap.add_argument("--steps", type=int, default=16, help="training steps per domain")
@@ -118,6 +172,10 @@ def main() -> None:
     ap.add_argument("--num-points", type=int, default=4096)
     ap.add_argument("--engines", default="torch,spconv")
     ap.add_argument("--cpu", action="store_true", help="run on the CPU (to try the script without a GPU)")
+    ap.add_argument("--dense-batch", type=int, default=16, help="clouds per step of the dense check")
+    ap.add_argument("--dense-steps", type=int, default=10, help="timed steps per variant of the dense check")
+    ap.add_argument("--dense-small", action="store_true", help="a small PointNetVLAD (to try the script)")
+    ap.add_argument("--no-compile", action="store_true", help="leave torch.compile out of the dense check")
     args = ap.parse_args()
 
     device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
@@ -144,6 +202,11 @@ def main() -> None:
                 res = kdf_plus_run(engine, stores, device, args.steps, args.batch)
             print(f"engine {engine}: KDF+ on MinkLoc3D, " + ", ".join(
                 f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in res.items()))  # fmt: skip
+    print(f"dense check: PointNetVLAD{' (small)' if args.dense_small else ''}, {args.dense_batch} x "
+          f"{args.num_points} points, median of {args.dense_steps} steps")
+    for line in dense_check(device, args.dense_batch, args.num_points, args.dense_steps, not args.no_compile,
+                            args.dense_small):
+        print(line, flush=True)
     print(f"total {time.perf_counter() - t0:.0f} s")
 
 

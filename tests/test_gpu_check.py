@@ -11,7 +11,8 @@ import sys
 # A None entry makes `import x` fail and importlib.util.find_spec('x') return None: as if not installed.
 for name in ('hydra', 'omegaconf', 'optuna', 'wandb', 'submitit'):
     sys.modules[name] = None
-sys.argv = ['gpu_check.py', '--cpu', '--steps', '4', '--batch', '8', '--num-points', '256', '--engines', 'torch']
+sys.argv = ['gpu_check.py', '--cpu', '--steps', '4', '--batch', '8', '--num-points', '256', '--engines', 'torch',
+            '--dense-small', '--dense-batch', '4', '--dense-steps', '1', '--no-compile']
 import runpy
 runpy.run_path(%r, run_name='__main__')
 """
@@ -26,3 +27,8 @@ def test_gpu_check_runs_without_hydra_optuna_or_wandb():
     assert "engine torch: forward on cpu vs CPU reference, largest relative difference 0.00e+00" in out
     line = next(l for l in out.splitlines() if "KDF+ on MinkLoc3D" in l)
     assert "domain2_clouds_per_s" in line and "memory_pairs 32" in line
+    dense = {l.split(":")[0]: l for l in out.splitlines() if l.startswith("dense ")}
+    assert "descriptor difference 0.0e+00" in dense["dense fp32"] and "speed-up 1.00x" in dense["dense fp32"]
+    bf16 = float(dense["dense bf16-mixed"].rsplit(" ", 1)[1])
+    assert 0 < bf16 < 0.05  # bf16 rounds the descriptors, a little
+    assert "dense fp32 + compile" not in dense  # --no-compile
