@@ -146,3 +146,30 @@ def test_mid_epoch_resume_continues_with_the_same_bank_and_key_encoder(compose_c
         assert torch.equal(x, y), k
     for (k, x), y in zip(full.state_dict().items(), resumed.state_dict().values()):
         assert torch.equal(x, y), k
+
+
+def test_bank_fill_covers_the_index_space_under_each_replay(compose_cfg, tiny_stores):
+    from types import SimpleNamespace
+
+    from kdfplus_pl.data.datamodule import DomainDataModule
+    from kdfplus_pl.data.memory_data import MemoryDataset
+    from kdfplus_pl.memory.buffer import MemoryBuffer
+    from kdfplus_pl.protocol import build_module
+
+    module = build_module(compose_cfg("method=ccl_contrastive", *TINY_MEM))
+    part = module.parts[0]
+    buffer = MemoryBuffer(4)  # four pairs of domain 0
+    pos = tiny_stores[0].positives
+    anchors = [a for a in range(len(tiny_stores[0].train_idx)) if len(pos.row(a))][:4]
+    buffer.add(0, anchors, [int(pos.row(a)[0]) for a in anchors])
+    memory = MemoryDataset(tiny_stores, buffer)
+    n_cur = len(tiny_stores[1].train_idx)
+    for replay in ("sample_er", "mix"):
+        dm = DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0, memory=memory, replay=replay)
+        part.on_domain_start(module, 1)
+        fake = SimpleNamespace(trainer=SimpleNamespace(datamodule=dm), device=torch.device("cpu"))
+        part.contrastive.fill(fake)
+        c = part.contrastive
+        assert c.num_current == n_cur and len(c.bank) == n_cur + 8
+        assert c.bank_domain[:n_cur].eq(1).all() and c.bank_domain[n_cur:].eq(0).all()
+        assert torch.allclose(c.bank.norm(dim=1), torch.ones(len(c.bank)), atol=1e-5)

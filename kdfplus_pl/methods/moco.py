@@ -102,23 +102,23 @@ class ContrastiveBank:
     # ------------------------------------------------------------------ bank
     @torch.no_grad()
     def fill(self, module) -> None:
-        """One pass of f_k over the domain's training clouds and the memory slots (eval mode, no augmentation)."""
-        from torch.utils.data import DataLoader
+        """One pass of f_k over the training index space in order (eval mode, no augmentation): the domain's
+        clouds (every domain's under joint training), then the memory slots (inside that space under ``mix``)."""
+        from torch.utils.data import BatchSampler, DataLoader, SequentialSampler
 
         dm = module.trainer.datamodule
         enc = self.key_encoder.to(module.device).eval()
+        mixed = dm.replay == "mix"
+        datasets = [dm.train_set] + ([dm.memory] if dm.memory is not None and not mixed else [])
         keys, domains, positions = [], [], []
-        loaders = [dm.selection_dataloader()]
-        if dm.memory is not None:
-            loaders.append(DataLoader(dm.memory, batch_size=dm.eval_batch_size, shuffle=False,
-                                      collate_fn=lambda b: b, num_workers=0))
-        for loader in loaders:
-            for batch in loader:
+        for ds in datasets:
+            batches = BatchSampler(SequentialSampler(range(len(ds))), dm.eval_batch_size, drop_last=False)
+            for batch in DataLoader(ds, batch_sampler=batches, collate_fn=lambda b: b, num_workers=0):
                 keys.append(enc(batch["clouds"].to(module.device)).float())
                 domains.append(batch["domain"].to(module.device))
                 positions.append(batch["positions"].to(module.device))
-        enc.train()  # as MoCo, the key encoder then runs in train mode (BatchNorm on the batch)
-        self.num_current = len(dm.train_set) if dm.replay != "mix" else dm.train_set.offset
+        enc.train()
+        self.num_current = dm.train_set.offset if mixed else len(dm.train_set)
         self.bank = torch.cat(keys)
         self.bank_domain = torch.cat(domains)
         self.bank_positions = torch.cat(positions)
