@@ -151,7 +151,7 @@ class ContinualLPRModule(L.LightningModule):
             cur_idx = torch.arange(len(clouds), device=clouds.device)
         # The head's GeM feature only for the clouds it reads (the current ones), none without a head.
         gem_rows = cur_idx if self.loss_head is not None else False
-        if self.method.memory_forward == "separate" and mem_idx.numel() and cur_idx.numel() < len(clouds):
+        if self.method.memory_forward == "separate" and mem_idx.numel():  # needs pr_on=current (compose checks)
             out = self._forward_separately(clouds, cur_idx, mem_idx, gem_rows)
         else:
             out = self.backbone(clouds, gem_rows=gem_rows)
@@ -205,7 +205,7 @@ class ContinualLPRModule(L.LightningModule):
         scale-sensitive L_PR cheat through BatchNorm's batch statistics: the unit variance that BatchNorm
         imposes can be put into the memory-vs-current gap, and the current descriptors shrink together
         towards the triplet's collapse value (the margin). Rows come back in the batch's order."""
-        cur = self.backbone(clouds[cur_idx], gem_rows=False if gem_rows is False else True)
+        cur = self.backbone(clouds[cur_idx], gem_rows=gem_rows is not False)
         mem = self.backbone(clouds[mem_idx], gem_rows=False)
         emb = cur["embedding"].new_empty((len(clouds), cur["embedding"].shape[1]))
         emb = emb.index_put((cur_idx,), cur["embedding"]).index_put((mem_idx,), mem["embedding"])

@@ -107,7 +107,7 @@ def test_ccl_contrastive_runs_the_tiny_protocol_and_fills_one_slot_per_element(c
         assert float(r["loss/total"]) == pytest.approx(total, rel=1e-4, abs=1e-6)
 
 
-def test_bank_holds_the_domain_then_the_memory_and_updates_the_batch_slots():
+def test_bank_slots_are_the_current_index_then_the_memory_slot_past_the_domain():
     bank = ContrastiveBank(num_negatives=4)
     bank.num_current = 10
     bank.bank = torch.zeros(14, 2)

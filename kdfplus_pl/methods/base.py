@@ -50,6 +50,10 @@ class MethodPart:
         are optimised, checkpointed and moved with the model."""
         return []
 
+    #: True when the part's own objective takes L_PR's place in the total (CCL's contrastive loss); the module
+    #: still computes and logs L_PR, which also drives the batch expansion.
+    replaces_pr = False
+
     #: True when :meth:`combine` replaces the plain sum of the loss terms (MICL's uncertainty weighting).
     combines_terms = False
 

@@ -51,7 +51,7 @@ class Method:
 
     @property
     def replaces_pr(self) -> bool:
-        return any(getattr(p, "replaces_pr", False) for p in self.parts)
+        return any(p.replaces_pr for p in self.parts)
 
     @property
     def teacher_on_current(self) -> bool:

@@ -104,7 +104,9 @@ class ContrastiveBank:
     def fill(self, module) -> None:
         """One pass of f_k over the training index space in order (eval mode, no augmentation): the domain's
         clouds (every domain's under joint training), then the memory slots (inside that space under ``mix``)."""
-        from torch.utils.data import BatchSampler, DataLoader, SequentialSampler
+        from torch.utils.data import DataLoader
+
+        from kdfplus_pl.data.datamodule import _identity
 
         dm = module.trainer.datamodule
         enc = self.key_encoder.to(module.device).eval()
@@ -112,8 +114,7 @@ class ContrastiveBank:
         datasets = [dm.train_set] + ([dm.memory] if dm.memory is not None and not mixed else [])
         keys, domains, positions = [], [], []
         for ds in datasets:
-            batches = BatchSampler(SequentialSampler(range(len(ds))), dm.eval_batch_size, drop_last=False)
-            for batch in DataLoader(ds, batch_sampler=batches, collate_fn=lambda b: b, num_workers=0):
+            for batch in DataLoader(ds, batch_size=dm.eval_batch_size, shuffle=False, collate_fn=_identity):
                 keys.append(enc(batch["clouds"].to(module.device)).float())
                 domains.append(batch["domain"].to(module.device))
                 positions.append(batch["positions"].to(module.device))
