@@ -66,6 +66,10 @@ class ContinualLPRModule(L.LightningModule):
         head = self.method.loss_head
         self.loss_head = LossHead(backbone.gem_dim, hidden=int(head.get("hidden", 128))) if head else None
         self.head_lr_scale = float(head.get("lr_scale", 0.5)) if head else 1.0
+        # The paper trains the head "jointly with the entire model": its MSE reaches the backbone. Detaching
+        # its input (an option, for the plasticity diagnosis in docs/results.md) keeps the backbone's
+        # gradient to L_PR, L_KD and L_Rehearsal alone.
+        self.head_detach_input = bool(head.get("detach_input", False)) if head else False
         self.teacher: nn.Module | None = None
         self.log_every_n_steps = int(log_every_n_steps)
         self.max_nonfinite_steps = int(max_nonfinite_steps)
@@ -161,7 +165,7 @@ class ContinualLPRModule(L.LightningModule):
                    clouds=clouds)
         terms: dict[str, torch.Tensor] = {"pr": pr.loss}
         if self.loss_head is not None:
-            pred = self.loss_head(out["gem"])
+            pred = self.loss_head(out["gem"].detach() if self.head_detach_input else out["gem"])
             terms["loss_head"] = loss_head_mse(pred, pr.per_sample, pr.valid)
         if self.teacher is not None:
             # The teacher's embeddings of the memory batch, computed once, serve L_KD and L_Rehearsal.

@@ -113,6 +113,7 @@ def test_loss_head_target_detached_input_not():
         ({"replay": "none"}, "replay=none"),
         ({"memory": None}, "method.memory is not set"),
         ({"replay": "sometimes"}, "replay='sometimes' is unknown"),
+        ({"loss_head": {"hidden": 128, "detach_inptu": True}}, "unknown keys \\['detach_inptu'\\]"),
     ],
 )
 def test_impossible_compositions_fail_at_composition(compose_cfg, override, match):
@@ -240,3 +241,22 @@ def test_pr_on_all_includes_memory_samples_in_the_triplet_loss(compose_cfg, tiny
     module.method.pr_on = "current"
     cur = module.training_step(batch, 0)["num_triplets"]
     assert full > cur  # memory anchors join the triplets under pr_on=all (InCloud's trainer)
+
+
+@pytest.mark.parametrize("detach", [False, True])
+def test_loss_head_mse_reaches_the_backbone_unless_its_input_is_detached(compose_cfg, tiny_stores, detach):
+    cfg = compose_cfg("method=kdf_plus", *TINY_MEM, f"method.loss_head.detach_input={str(detach).lower()}")
+    L.seed_everything(0, verbose=False)
+    module = build_module(cfg)
+    module.log = lambda *a, **k: None  # no trainer attached in this unit test
+    captured = {}
+    orig = module.loss_head.forward
+    module.loss_head.forward = lambda gem: (captured.setdefault("gem", gem), orig(gem))[1]
+    dm = DomainDataModule(tiny_stores[0], 0, batch_start=16, seed=0)
+    module.training_step(next(iter(dm.train_dataloader())), 0)
+    assert captured["gem"].requires_grad is (not detach)
+    # The head's own MSE, recomputed on the captured input: its gradient on the backbone is zero iff detached.
+    module.zero_grad()
+    module.loss_head(captured["gem"]).pow(2).mean().backward()
+    backbone_grad = sum(float(p.grad.abs().sum()) for p in module.backbone.parameters() if p.grad is not None)
+    assert (backbone_grad > 0) is (not detach)

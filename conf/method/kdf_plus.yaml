@@ -26,3 +26,4 @@ fusion:
 loss_head:
   hidden: 128
   lr_scale: 0.5         # paper: the loss-aware layer learns at half the backbone's rate
+  detach_input: false   # paper: trained jointly with the model (true: the head's MSE stops at its input)

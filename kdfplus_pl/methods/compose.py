@@ -106,6 +106,10 @@ def build_method(cfg: dict[str, Any]) -> Method:
     head = cfg.get("loss_head")
     if sampling == "loss_aware" and not head:
         raise ConfigError(f"{where}: sampling=loss_aware needs the loss-prediction head (method.loss_head).")
+    unknown = sorted(set(head or {}) - {"hidden", "lr_scale", "detach_input"})
+    if unknown:
+        raise ConfigError(f"{where}: method.loss_head has unknown keys {unknown}; it takes hidden, lr_scale and "
+                          "detach_input.")
     pr_on = cfg.get("pr_on") or "current"
     if pr_on not in ("current", "all"):
         raise ConfigError(f"{where}: pr_on={pr_on!r}: choose 'current' (the paper) or 'all' (InCloud).")
