@@ -10,7 +10,11 @@ engine that imports (the pure-PyTorch one always; spconv when ``spconv-cu12x`` i
 2. a short KDF+ run on MinkLoc3D over two tiny domains of the embedded benchmark: domain 1
    trains the student and the loss head, the boundary selects the memory by loss-aware sampling,
    domain 2 trains with the teacher, experience replay, ranking distillation and rehearsal —
-   timed per step after warm-up: clouds/s, peak GPU memory.
+   timed per step after warm-up: clouds/s, peak GPU memory. It runs in fp32, under each mixed
+   precision of ``--precisions`` (Lightning's ``bf16-mixed`` by default; spconv's own autocast casts
+   its convolutions to fp16), and under the last of those with ``torch.compile`` on the dense parts
+   only (the loss head and the triplet losses: the sparse shapes change every batch), each with its
+   speed-up over fp32 in the same script.
 
 Then, for the dense backbone (issue 10's GPU part): a training step of PointNetVLAD as published
 (16 clouds of 4096 points) in fp32, under bf16 autocast (Lightning's ``bf16-mixed``), and each of those
@@ -87,11 +91,22 @@ def forward_check(engine: str, clouds: torch.Tensor, device: torch.device) -> fl
     return float(((ref - got).norm(dim=1) / ref.norm(dim=1)).max())
 
 
-def kdf_plus_run(engine: str, stores, device: torch.device, steps: int, batch: int) -> dict:
+def compile_dense_parts(module: ContinualLPRModule) -> None:
+    """torch.compile on the dense parts of a MinkLoc3D KDF+ step only: the loss head and the triplet losses
+    of the mined triples (L_PR's and the rehearsal's). The sparse pyramid is left eager: its voxel counts and
+    kernel maps change every batch. ``dynamic=True`` because the batch grows during a domain."""
+    module.loss_head = torch.compile(module.loss_head, dynamic=True)
+    module.criterion.triplet_losses = torch.compile(module.criterion.triplet_losses, dynamic=True)
+
+
+def kdf_plus_run(engine: str, stores, device: torch.device, steps: int, batch: int, precision: str = "32-true",
+                 compile_dense: bool = False) -> dict:
     method_cfg = load_yaml(ROOT / "conf" / "method" / "kdf_plus.yaml")
     method_cfg["memory"]["num_pairs"] = min(method_cfg["memory"]["num_pairs"], 32)  # tiny domains
     L.seed_everything(0, verbose=False)
     module = ContinualLPRModule(MinkLoc3D(engine=engine), lr=1e-3, method=build_method(method_cfg))
+    if compile_dense:
+        compile_dense_parts(module)
     buffer = MemoryBuffer(module.method.num_pairs)
     out = {}
     for t, store in enumerate(stores):
@@ -102,6 +117,7 @@ def kdf_plus_run(engine: str, stores, device: torch.device, steps: int, batch: i
         dm = DomainDataModule(store, t, batch_start=batch, seed=0, memory=memory, replay=module.method.replay)
         timer = StepTimer(warmup=3)
         trainer = L.Trainer(max_epochs=50, max_steps=steps, accelerator=device.type, devices=1, logger=False,
+                            precision=precision,
                             enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
                             callbacks=[timer])  # fmt: skip
         if device.type == "cuda":
@@ -165,6 +181,17 @@ def dense_check(device: torch.device, batch: int, num_points: int, steps: int, c
     return lines
 
 
+def kdf_variants(args) -> list[tuple[str, str, bool]]:
+    """The KDF+ runs per engine: fp32, each mixed precision asked for, and the last of those with the dense
+    parts compiled (unless --no-compile)."""
+    variants = [("fp32", "32-true", False)]
+    mixed = [p for p in args.precisions.split(",") if p and p != "32-true"]
+    variants += [(p, p, False) for p in mixed]
+    if mixed and not args.no_compile:
+        variants.append((f"{mixed[-1]} + compile (dense parts)", mixed[-1], True))
+    return variants
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description="GPU check of the sparse backbones and KDF+ training speed")
     ap.add_argument("--steps", type=int, default=16, help="training steps per domain")
@@ -175,7 +202,9 @@ def main() -> None:
     ap.add_argument("--dense-batch", type=int, default=16, help="clouds per step of the dense check")
     ap.add_argument("--dense-steps", type=int, default=10, help="timed steps per variant of the dense check")
     ap.add_argument("--dense-small", action="store_true", help="a small PointNetVLAD (to try the script)")
-    ap.add_argument("--no-compile", action="store_true", help="leave torch.compile out of the dense check")
+    ap.add_argument("--precisions", default="32-true,bf16-mixed",
+                    help="Lightning precisions of the KDF+ runs (fp32 always first)")
+    ap.add_argument("--no-compile", action="store_true", help="leave torch.compile out of both checks")
     args = ap.parse_args()
 
     device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
@@ -188,6 +217,7 @@ def main() -> None:
         print(f"built {len(stores)} tiny domains in {time.perf_counter() - t0:.0f} s")
         rows = stores[0].train_idx[np.linspace(0, len(stores[0].train_idx) - 1, 16).astype(int)]
         clouds = torch.from_numpy(np.asarray(stores[0].clouds[rows], np.float32))
+        base_rate: dict[str, float] = {}
         for engine in args.engines.split(","):
             if engine == "spconv" and not spconv_available():
                 print("engine spconv: not installed (pip install spconv-cu12x), skipped")
@@ -199,9 +229,17 @@ def main() -> None:
                 if engine == "spconv" and device.type == "cpu":
                     print("engine spconv: no training on the CPU (its CPU backward needs CUDA)")
                     continue
-                res = kdf_plus_run(engine, stores, device, args.steps, args.batch)
-            print(f"engine {engine}: KDF+ on MinkLoc3D, " + ", ".join(
-                f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in res.items()))  # fmt: skip
+                for label, precision, compiled in kdf_variants(args):
+                    try:
+                        res = kdf_plus_run(engine, stores, device, args.steps, args.batch, precision, compiled)
+                    except Exception as err:  # a failing variant is a finding; the check goes on
+                        print(f"engine {engine}: KDF+ on MinkLoc3D, {label}: failed "
+                              f"({type(err).__name__}: {str(err).splitlines()[0][:200]})")
+                        continue
+                    base = base_rate.setdefault(engine, res["domain2_clouds_per_s"])
+                    print(f"engine {engine}: KDF+ on MinkLoc3D, {label}: " + ", ".join(
+                        f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in res.items())
+                        + f", speed-up {res['domain2_clouds_per_s'] / base:.2f}x vs fp32", flush=True)  # fmt: skip
     print(f"dense check: PointNetVLAD{' (small)' if args.dense_small else ''}, {args.dense_batch} x "
           f"{args.num_points} points, median of {args.dense_steps} steps")
     for line in dense_check(device, args.dense_batch, args.num_points, args.dense_steps, not args.no_compile,

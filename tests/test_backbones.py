@@ -78,6 +78,20 @@ def test_gradients_reach_every_parameter(name):
     assert not zero, zero
 
 
+def test_trains_under_bf16_autocast_close_to_fp32(name):
+    # trainer.precision=bf16-mixed (the GPU preset's option): the sparse matmuls run in bf16 and the sums over
+    # kernel offsets accumulate in fp32, so a step runs and the descriptor stays near the fp32 one.
+    torch.manual_seed(0)
+    model = BACKBONES[name]().train()
+    x = clouds(3, 384)
+    ref = model(x)["embedding"]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(x)["embedding"]
+    (out.float() @ torch.randn(256)).sum().backward()
+    assert ((out.float() - ref).norm(dim=1) / ref.norm(dim=1)).max() < 3e-2
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters() if p.requires_grad)
+
+
 def test_a_few_steps_on_the_tiny_benchmark_lower_the_triplet_loss(name, tiny_stores):
     torch.manual_seed(0)
     model = BACKBONES[name]().train()

@@ -3,6 +3,8 @@
 * ``torch``: pure PyTorch. Per kernel offset one gather, one matmul and one ``index_add_``
   (a scatter-add in a fixed order on the CPU, so results are exact against a dense
   ``conv3d`` and identical at any thread count). Runs everywhere; autograd does the backward.
+  Under autocast (``trainer.precision=bf16-mixed``) the matmuls run in the low precision and the
+  sums over offsets accumulate in the features' fp32.
 * ``spconv``: spconv 2.x (``pip install spconv-cu12x`` on a GPU machine). Its CPU backward
   needs a CUDA stream and its multi-threaded CPU forward was intermittently wrong here
   (docs/sparse_convolution.md), so it is used on CUDA tensors only; ``auto`` picks it there
@@ -42,7 +44,7 @@ class TorchEngine:
         n = x.feats.shape[0]
         out = x.feats.new_zeros(n, weight.shape[-1])
         for d, i, o in cached_pairs(x.manager, x.stride, kernel_size):
-            out.index_add_(0, o, x.feats.index_select(0, i) @ weight[d])
+            out.index_add_(0, o, (x.feats.index_select(0, i) @ weight[d]).to(out.dtype))
         return x.replace(out)
 
     def conv_down(self, x: SparseTensor, weight: torch.Tensor) -> SparseTensor:
@@ -51,7 +53,7 @@ class TorchEngine:
         coarse = x.manager.coords[2 * x.stride]
         out = x.feats.new_zeros(len(coarse), weight.shape[-1])
         for d, rows in _offset_groups(x.manager, ("down_groups", x.stride), offset):
-            out.index_add_(0, parent[rows], x.feats.index_select(0, rows) @ weight[d])
+            out.index_add_(0, parent[rows], (x.feats.index_select(0, rows) @ weight[d]).to(out.dtype))
         return SparseTensor(out, 2 * x.stride, x.manager)
 
     def conv_up(self, x: SparseTensor, weight: torch.Tensor) -> SparseTensor:
@@ -60,7 +62,7 @@ class TorchEngine:
         parent, offset = downsample(x.manager, fine)
         out = x.feats.new_zeros(len(parent), weight.shape[-1])
         for d, rows in _offset_groups(x.manager, ("down_groups", fine), offset):
-            out.index_add_(0, rows, x.feats.index_select(0, parent[rows]) @ weight[d])
+            out.index_add_(0, rows, (x.feats.index_select(0, parent[rows]) @ weight[d]).to(out.dtype))
         return SparseTensor(out, fine, x.manager)
 
 
