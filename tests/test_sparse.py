@@ -136,6 +136,34 @@ def test_downsampling_and_transposed_conv_match_dense(num_threads, threads):
     assert torch.allclose(z.feats, at_voxels(ref_up, z), atol=1e-5)
 
 
+def test_downsampling_and_transposed_conv_gradients_match_dense():
+    x = random_sparse(seed=4, requires_grad=True)
+    down, up = SparseConv3d(3, 4, 2, stride=2, engine="torch"), SparseConvTranspose3d(4, 5, engine="torch")
+    z = up(down(x))
+    xd = densify(x, GRID).detach().requires_grad_(True)
+    wd = dense_weight(down.weight.detach(), 2).requires_grad_(True)
+    wu = up.weight.detach().permute(1, 2, 0).reshape(4, 5, 2, 2, 2).requires_grad_(True)
+    ref = F.conv_transpose3d(F.conv3d(xd, wd, stride=2), wu, stride=2)
+    g = torch.randn_like(z.feats)
+    (z.feats * g).sum().backward()
+    (at_voxels(ref, z) * g).sum().backward()
+    assert torch.allclose(x.feats.grad, at_voxels(xd.grad, x), atol=1e-5)
+    assert torch.allclose(dense_weight(down.weight.grad, 2), wd.grad, atol=1e-4)
+    assert torch.allclose(up.weight.grad.permute(1, 2, 0).reshape(4, 5, 2, 2, 2), wu.grad, atol=1e-4)
+
+
+def test_gather_matmul_scatter_backward_passes_gradcheck():
+    from kdfplus_pl.models.sparse.engines import gather_matmul_scatter
+
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(7, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    weight = torch.randn(4, 3, 2, dtype=torch.float64, generator=g, requires_grad=True)
+    # Offsets with repeated input and output rows, one offset unused: index_add_ must sum them.
+    pairs = [(0, torch.tensor([0, 1, 1, 6]), torch.tensor([2, 2, 0, 4])), (2, torch.tensor([3, 5]), torch.tensor([1, 1])),
+             (3, torch.tensor([4]), torch.tensor([0]))]
+    assert torch.autograd.gradcheck(lambda f, w: gather_matmul_scatter(f, w, pairs, 5), (feats, weight))
+
+
 def test_results_are_identical_at_any_thread_count(threads):
     outs = []
     for n in (1, 2):
@@ -152,6 +180,27 @@ def test_negative_coordinates_downsample_by_floor():
     x = SparseTensor(torch.ones(4, 1), 1, manager)
     y = SparseConv3d(1, 1, 2, stride=2, engine="torch")(x)
     assert sorted(map(tuple, y.coords.tolist())) == [(0, -2, -2, -2), (0, 0, 0, 0)]
+
+
+@pytest.mark.parametrize("stride,kernel", [(1, 1), (1, 3), (1, 5), (2, 3), (4, 5), (8, 3)])
+def test_neighbour_table_matches_a_dictionary_lookup(stride, kernel):
+    from kdfplus_pl.models.sparse.kernel_map import kernel_offsets, neighbour_table
+
+    g = torch.Generator().manual_seed(stride * 10 + kernel)
+    # Dense enough that columns hold runs of z neighbours; negative coordinates and three clouds.
+    xyz = (torch.randint(-6, 6, (3 * 300, 3), generator=g)) * stride
+    b = torch.arange(3).repeat_interleave(300)
+    coords = torch.unique(torch.cat([b[:, None], xyz], 1), dim=0)
+    coords = coords[torch.randperm(len(coords), generator=g)]  # rows not in key order
+    manager = CoordinateManager(batch_size=3)
+    manager.coords[stride] = coords
+    table = neighbour_table(manager, stride, kernel)
+    row = {tuple(c): i for i, c in enumerate(coords.tolist())}
+    offsets = (kernel_offsets(kernel) * stride).tolist()
+    expected = torch.tensor([[row.get((c[0], c[1] + d[0], c[2] + d[1], c[3] + d[2]), -1) for c in coords.tolist()]
+                             for d in offsets])
+    assert torch.equal(table, expected)
+    assert (table >= 0).sum() > len(coords) or kernel == 1  # neighbours besides each voxel itself
 
 
 def test_gem_pools_each_cloud_on_its_own_voxels():

@@ -2,7 +2,8 @@
 
 * ``torch``: pure PyTorch. Per kernel offset one gather, one matmul and one ``index_add_``
   (a scatter-add in a fixed order on the CPU, so results are exact against a dense
-  ``conv3d`` and identical at any thread count). Runs everywhere; autograd does the backward.
+  ``conv3d`` and identical at any thread count), and a backward of the same shape (an
+  autograd Function: ``_GatherMatmulScatter``). Runs everywhere.
   Under autocast (``trainer.precision=bf16-mixed``) the matmuls run in the low precision and the
   sums over offsets accumulate in the features' fp32.
 * ``spconv``: spconv 2.x (``pip install spconv-cu12x`` on a GPU machine). Its CPU backward
@@ -36,34 +37,71 @@ def check_engine_name(name: str) -> str:
     return name
 
 
+class _GatherMatmulScatter(torch.autograd.Function):
+    """``out[o] += in[i] @ W[d]`` for each (d, i, o) of a kernel map, with a backward of the same shape.
+
+    Autograd through a Python loop of ``index_select`` / ``index_add_`` would, per kernel offset, fill
+    a zero tensor the size of the whole input for the gather's gradient and add it into the running
+    sum: O(K³ · N · C) memory traffic, as much as the matmuls themselves at K = 5. This backward
+    scatters each offset's input gradient into one buffer instead.
+    """
+
+    @staticmethod
+    def forward(ctx, feats, weight, pairs, n_out):
+        out = feats.new_zeros(n_out, weight.shape[-1])
+        for d, i, o in pairs:
+            # Under autocast the product is bf16/fp16; the sum over offsets stays in the features' dtype.
+            out.index_add_(0, o, (feats.index_select(0, i) @ weight[d]).to(out.dtype))
+        ctx.save_for_backward(feats, weight)
+        ctx.pairs = pairs
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        feats, weight = ctx.saved_tensors
+        grad_out = grad_out.to(feats.dtype)
+        grad_feats = torch.zeros_like(feats) if ctx.needs_input_grad[0] else None
+        grad_weight = torch.zeros_like(weight) if ctx.needs_input_grad[1] else None
+        w = weight.to(feats.dtype)
+        for d, i, o in ctx.pairs:
+            g = grad_out.index_select(0, o)
+            if grad_weight is not None:
+                grad_weight[d] += (feats.index_select(0, i).t() @ g).to(weight.dtype)
+            if grad_feats is not None:
+                grad_feats.index_add_(0, i, g @ w[d].t())
+        return grad_feats, grad_weight, None, None
+
+
+def gather_matmul_scatter(feats: torch.Tensor, weight: torch.Tensor, pairs, n_out: int) -> torch.Tensor:
+    return _GatherMatmulScatter.apply(feats, weight, pairs, n_out)
+
+
 class TorchEngine:
     name = "torch"
 
     def conv(self, x: SparseTensor, weight: torch.Tensor, kernel_size: int) -> SparseTensor:
         """Same-coordinate convolution: out[j] = Σ_d W[d]ᵀ·in[j + d·stride] over occupied neighbours."""
-        n = x.feats.shape[0]
-        out = x.feats.new_zeros(n, weight.shape[-1])
-        for d, i, o in cached_pairs(x.manager, x.stride, kernel_size):
-            out.index_add_(0, o, (x.feats.index_select(0, i) @ weight[d]).to(out.dtype))
-        return x.replace(out)
+        pairs = cached_pairs(x.manager, x.stride, kernel_size)
+        return x.replace(gather_matmul_scatter(x.feats, weight, pairs, x.feats.shape[0]))
 
     def conv_down(self, x: SparseTensor, weight: torch.Tensor) -> SparseTensor:
         """Kernel 2, stride 2: each voxel feeds its parent at twice the stride through the weight of its offset."""
-        parent, offset = downsample(x.manager, x.stride)
+        parent, _ = downsample(x.manager, x.stride)
         coarse = x.manager.coords[2 * x.stride]
-        out = x.feats.new_zeros(len(coarse), weight.shape[-1])
-        for d, rows in _offset_groups(x.manager, ("down_groups", x.stride), offset):
-            out.index_add_(0, parent[rows], (x.feats.index_select(0, rows) @ weight[d]).to(out.dtype))
-        return SparseTensor(out, 2 * x.stride, x.manager)
+        pairs = [(d, rows, parent[rows]) for d, rows in _down_groups(x.manager, x.stride)]
+        return SparseTensor(gather_matmul_scatter(x.feats, weight, pairs, len(coarse)), 2 * x.stride, x.manager)
 
     def conv_up(self, x: SparseTensor, weight: torch.Tensor) -> SparseTensor:
         """Transposed kernel-2, stride-2 convolution onto the finer coordinates the downsampling came from."""
         fine = x.stride // 2
-        parent, offset = downsample(x.manager, fine)
-        out = x.feats.new_zeros(len(parent), weight.shape[-1])
-        for d, rows in _offset_groups(x.manager, ("down_groups", fine), offset):
-            out.index_add_(0, rows, (x.feats.index_select(0, parent[rows]) @ weight[d]).to(out.dtype))
-        return SparseTensor(out, fine, x.manager)
+        parent, _ = downsample(x.manager, fine)
+        pairs = [(d, parent[rows], rows) for d, rows in _down_groups(x.manager, fine)]
+        return SparseTensor(gather_matmul_scatter(x.feats, weight, pairs, len(parent)), fine, x.manager)
+
+
+def _down_groups(manager, stride: int) -> list[tuple[int, torch.Tensor]]:
+    """The fine voxels of each of the 8 kernel-2 offsets, for the downsampling from ``stride``."""
+    return _offset_groups(manager, ("down_groups", stride), downsample(manager, stride)[1])
 
 
 def _offset_groups(manager, key, offset: torch.Tensor) -> list[tuple[int, torch.Tensor]]:

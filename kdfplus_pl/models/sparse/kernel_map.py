@@ -1,6 +1,6 @@
 """Kernel maps of the pure-PyTorch engine: which input voxel feeds which output voxel, per kernel offset.
 
-Everything is vectorised over voxels and offsets (one ``searchsorted`` for all offsets of a
+Everything is vectorised over voxels and offsets (one ``searchsorted`` for all columns of a
 kernel) and cached on the coordinate manager, so the two 3³ convolutions of a block and the
 self-attention that follows reuse one map per forward.
 """
@@ -30,21 +30,38 @@ def neighbour_table(manager: CoordinateManager, stride: int, kernel_size: int) -
 
     Input and output coordinates are the same set (a generalised sparse convolution with
     stride 1, as MinkowskiEngine's and spconv's submanifold convolutions compute).
+
+    One bisection per (dx, dy) column instead of one per offset (K² instead of K³: 25 instead of 125
+    for MinkLoc3D's first kernel): keys sort by (batch, x, y, z), so the voxels of one column with z in
+    [z − c·s, z + c·s] are the (at most K) consecutive keys from the first one at or above z − c·s.
+    Each of those K candidates is kept when its key lies within c·s of the column's centre key.
     """
     keys, order = manager.sorted_keys(stride)
+    k, c, n = kernel_size, kernel_size // 2, keys.numel()
     offsets = kernel_offsets(kernel_size, keys.device) * stride
+    if n == 0:
+        return keys.new_full((len(offsets), 0), -1)
+    zero = encode(torch.zeros(1, 4, dtype=torch.long, device=keys.device))
+    # The (dx, dy, 0) offsets, one per column, in kernel order (offset d = column·K + dz + c).
+    column = offsets[c::k]
+    centre_delta = encode(torch.cat([torch.zeros_like(column[:, :1]), column], 1)) - zero
     # Keys are linear in the coordinates, so a neighbour's key is the voxel's key plus the offset's:
     # queries built from the sorted keys are sorted too, which makes the bisection cache-friendly.
-    delta = encode(torch.cat([torch.zeros_like(offsets[:, :1]), offsets], 1)) - encode(
-        torch.zeros(1, 4, dtype=torch.long, device=keys.device)
-    )
-    query = keys[None, :] + delta[:, None]
-    if keys.numel() == 0:
-        return query.new_full(query.shape, -1)
-    pos = torch.searchsorted(keys, query).clamp(max=keys.numel() - 1)
-    hit = order[pos].masked_fill(keys[pos] != query, -1)
-    table = torch.empty_like(hit)
-    table[:, order] = hit  # back to the voxels' own row order
+    centre = keys[None, :] + centre_delta[:, None]  # (K², N)
+    reach = c * stride
+    first = torch.searchsorted(keys, centre - reach)  # (K², N)
+    cand = first[:, None, :] + torch.arange(k, device=keys.device)[None, :, None]  # (K², K, N)
+    inside = cand < n
+    cand = cand.clamp(max=n - 1)
+    diff = keys[cand] - centre[:, None, :]
+    hit = inside & (diff >= -reach) & (diff <= reach)
+    # The candidate's offset index from its z distance; different candidates of a voxel's column are
+    # different keys, so no two land on the same (offset, voxel).
+    d = torch.arange(k * k, device=keys.device)[:, None, None] * k + torch.div(diff + reach, stride,
+                                                                              rounding_mode="floor")
+    voxel = torch.arange(n, device=keys.device).expand_as(cand)
+    table = keys.new_full((k**3, n), -1)
+    table[d[hit], order[voxel[hit]]] = order[cand[hit]]  # back to the voxels' own row order
     return table
 
 
@@ -53,12 +70,11 @@ def cached_pairs(manager: CoordinateManager, stride: int, kernel_size: int) -> l
     key = ("pairs", stride, kernel_size)
     if key not in manager.cache:
         table = neighbour_table(manager, stride, kernel_size)
-        present = table >= 0
-        found = []
-        for d in range(table.shape[0]):
-            o = torch.nonzero(present[d], as_tuple=False).squeeze(1)
-            if o.numel():
-                found.append((d, table[d, o], o))
+        # One nonzero over the whole table (row-major, so grouped by offset), split by the offsets' counts.
+        d, o = torch.nonzero(table >= 0, as_tuple=True)
+        counts = torch.bincount(d, minlength=table.shape[0]).tolist()
+        rows = table[d, o]
+        found = [(k, i, j) for k, (i, j, n) in enumerate(zip(rows.split(counts), o.split(counts), counts)) if n]
         manager.cache[key] = found
     return manager.cache[key]
 
