@@ -33,6 +33,8 @@ def trim(result: dict[str, Any]) -> dict[str, Any]:
         "preset": (cfg.get("data") or {}).get("preset"),
         "lr": (cfg.get("optim") or {}).get("lr"),
         "rehearsal_weight": ((cfg.get("method") or {}).get("rehearsal") or {}).get("weight"),
+        # The whole method block (a few lines): a variant collected under a --tag shows what made it one.
+        "method": cfg.get("method"),
     }
     return out
 

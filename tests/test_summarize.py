@@ -39,6 +39,7 @@ def test_tag_keeps_variants_of_one_preset_apart(tmp_path, capsys):
     kept = {p.name: json.loads(p.read_text()) for p in (tmp_path / "kept").iterdir()}
     assert sorted(kept) == ["kdf_plus_w0.01-pnv-seed0.json", "kdf_plus_w0.5-pnv-seed0.json"]
     assert kept["kdf_plus_w0.5-pnv-seed0.json"]["settings"]["rehearsal_weight"] == 0.5
+    assert kept["kdf_plus_w0.5-pnv-seed0.json"]["settings"]["method"] == {"rehearsal": {"weight": 0.5}}
     assert "| kdf_plus_w0.5 | pnv | 1 | 55.00 |" in capsys.readouterr().out
 
 
