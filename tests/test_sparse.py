@@ -212,6 +212,25 @@ def test_gem_pools_each_cloud_on_its_own_voxels():
         assert torch.allclose(out[b], rows.pow(3).mean(0).pow(1 / 3), atol=1e-6)
 
 
+def test_clamp_pow_matches_autograd_of_the_plain_formula():
+    from kdfplus_pl.models.pooling import clamp_pow
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(40, 6, dtype=torch.float64, generator=g).relu()  # many values clamped to eps
+    p = torch.tensor([2.7], dtype=torch.float64, requires_grad=True)
+    a = x.clone().requires_grad_(True)
+    b = x.clone().requires_grad_(True)
+    up = torch.randn(40, 6, dtype=torch.float64, generator=g)
+    (clamp_pow(a, p, 1e-6) * up).sum().backward()
+    got_p = p.grad.clone()
+    p.grad = None
+    (b.clamp(min=1e-6).pow(p) * up).sum().backward()
+    assert torch.allclose(a.grad, b.grad, rtol=1e-10) and torch.allclose(got_p, p.grad, rtol=1e-10)
+    assert (a.grad == 0).any() and (a.grad != 0).any()  # the clamp's zero gradient, and the rest
+    pos = (torch.rand(5, 3, dtype=torch.float64, generator=g) + 0.1).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda v, q: clamp_pow(v, q, 1e-6), (pos, p))
+
+
 def test_an_engine_typo_fails_when_the_model_is_built():
     with pytest.raises(ValueError, match="backbone.model.engine"):
         SparseConv3d(1, 4, 3, engine="torc")

@@ -12,6 +12,7 @@ import math
 import torch
 from torch import nn
 
+from kdfplus_pl.models.pooling import clamp_pow
 from kdfplus_pl.models.sparse.engines import check_engine_name, resolve_engine
 from kdfplus_pl.models.sparse.tensor import SparseTensor
 
@@ -131,7 +132,7 @@ class SparseGeM(nn.Module):
         self.eps = eps
 
     def forward(self, x: SparseTensor) -> torch.Tensor:
-        powered = x.feats.clamp(min=self.eps).pow(self.p)
+        powered = clamp_pow(x.feats, self.p, self.eps)  # the voxels' powers, with a lean backward
         b = x.batch_size
         idx = x.batch_index
         total = powered.new_zeros(b, powered.shape[1]).index_add(0, idx, powered)
