@@ -1,4 +1,4 @@
-"""Median training-step time (forward, backward, Adam) of MinkLoc3D on the torch sparse engine.
+"""Median training-step time (forward, backward, Adam) of MinkLoc3D or CASSPR on the torch sparse engine.
 
 One process prints one figure, so two commits are compared by alternating them (their worktrees on
 ``PYTHONPATH``), pair by pair, on the same machine:
@@ -16,11 +16,13 @@ import time
 
 import torch
 
+from kdfplus_pl.models.casspr import CASSPR
 from kdfplus_pl.models.minkloc3d import MinkLoc3D
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--backbone", choices=("minkloc3d", "casspr"), default="minkloc3d")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--points", type=int, default=512)
     ap.add_argument("--steps", type=int, default=5)
@@ -28,7 +30,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
-    model = MinkLoc3D(engine="torch").train()
+    model = (MinkLoc3D if args.backbone == "minkloc3d" else CASSPR)(engine="torch").train()
     g = torch.Generator().manual_seed(0)
     clouds = torch.rand(args.batch, args.points, 3, generator=g) * 2 - 1
     clouds[:, : args.points // 2, 2] = -0.5  # half the points on a ground plane, as scans are
@@ -43,7 +45,7 @@ def main() -> None:
 
     step()  # warm-up
     times = [step() for _ in range(args.steps)]
-    print(f"MinkLoc3D step, {args.batch} x {args.points} points, {args.threads} thread(s): "
+    print(f"{args.backbone} step, {args.batch} x {args.points} points, {args.threads} thread(s): "
           f"median {statistics.median(times):.3f} s")
 
 

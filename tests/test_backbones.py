@@ -190,3 +190,27 @@ def test_every_method_trains_on_minkloc3d(method, compose_cfg, tiny_stores, tmp_
     assert summary["completed_steps"] == 2
     res = json.loads((Path(summary["run_dir"]) / "results.json").read_text())
     assert res["backbone"] == "minkloc3d" and res["recall_at_1"][1][0] is not None
+
+
+def test_casspr_weighted_neighbour_sum_matches_the_autograd_loop_and_gradcheck():
+    from kdfplus_pl.models.casspr import weighted_neighbour_sum
+
+    g = torch.Generator().manual_seed(0)
+    n, k, h, d = 6, 4, 2, 3
+    v = torch.randn(n, h, d, dtype=torch.float64, generator=g, requires_grad=True)
+    w = torch.randn(n, k, h, dtype=torch.float64, generator=g, requires_grad=True)
+    # As a kernel map: per offset each output voxel at most once; an input may feed several outputs.
+    pairs = [(0, torch.tensor([0, 1, 2]), torch.tensor([0, 1, 2])), (1, torch.tensor([3, 3]), torch.tensor([4, 5])),
+             (3, torch.tensor([5, 0, 2]), torch.tensor([1, 3, 0]))]
+    up = torch.randn(n, h, d, dtype=torch.float64, generator=g)
+    (weighted_neighbour_sum(v, w, pairs) * up).sum().backward()
+    got = v.grad.clone(), w.grad.clone()
+    v.grad = w.grad = None
+    ref = v.new_zeros(v.shape)
+    for kk, i, o in pairs:
+        ref = ref.index_add(0, o, w[o, kk, :, None] * v.index_select(0, i))
+    (ref * up).sum().backward()
+    assert torch.allclose(weighted_neighbour_sum(v, w, pairs), ref)
+    assert torch.allclose(got[0], v.grad) and torch.allclose(got[1], w.grad)
+    assert torch.autograd.gradcheck(lambda a, b: weighted_neighbour_sum(a, b, pairs), (v.detach().requires_grad_(),
+                                                                                      w.detach().requires_grad_()))

@@ -161,6 +161,44 @@ class CrossAttentionEncoder(nn.Module):
         return padded.view(n, length, -1)
 
 
+class _WeightedNeighbourSum(torch.autograd.Function):
+    """``out[o] += w[o, k, h] · v[i, h, :]`` over the (k, i, o) of a kernel map, with a backward of the same shape.
+
+    Autograd through the loop would, per offset, fill a zero tensor the size of all of ``w`` (the
+    gradient of ``w[o, k]``) and one the size of ``v`` (the gradient of the gather), then add both into
+    running sums: on CASSPR's 27 offsets that was the step's largest item after the matmuls. Each output
+    voxel has at most one neighbour per offset, so ``w``'s gradient is written, not summed.
+    """
+
+    @staticmethod
+    def forward(ctx, v, w, pairs):
+        out = v.new_zeros(v.shape)
+        for k, i, o in pairs:
+            out.index_add_(0, o, (w[o, k, :, None] * v.index_select(0, i)).to(out.dtype))
+        ctx.save_for_backward(v, w)
+        ctx.pairs = pairs
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        v, w = ctx.saved_tensors
+        grad = grad.to(v.dtype)
+        grad_v = torch.zeros_like(v) if ctx.needs_input_grad[0] else None
+        grad_w = torch.zeros_like(w) if ctx.needs_input_grad[1] else None
+        for k, i, o in ctx.pairs:
+            g = grad.index_select(0, o)
+            if grad_w is not None:
+                grad_w[o, k] = (g * v.index_select(0, i)).sum(-1).to(w.dtype)
+            if grad_v is not None:
+                grad_v.index_add_(0, i, w[o, k, :, None].to(v.dtype) * g)
+        return grad_v, grad_w, None
+
+
+def weighted_neighbour_sum(v: torch.Tensor, w: torch.Tensor, pairs) -> torch.Tensor:
+    """Per voxel, the sum over its neighbours (kernel offset k) of ``w[:, k, h]`` times their ``v[:, h]``."""
+    return _WeightedNeighbourSum.apply(v, w, pairs)
+
+
 class LightweightSelfAttention(nn.Module):
     """Fast Point Transformer's lightweight self-attention on a sparse tensor (3³ neighbourhood)."""
 
@@ -190,9 +228,7 @@ class LightweightSelfAttention(nn.Module):
         q = F.normalize(self.query(f).view(-1, h, d), dim=-1)
         v = self.value(f).view(-1, h, d)
         weight = torch.einsum("nhd,khd->nkh", q, F.normalize(self.offset_encoding, dim=-1))
-        out = v.new_zeros(v.shape)
-        for k, i, o in cached_pairs(x.manager, x.stride, self.kernel_size):
-            out.index_add_(0, o, weight[o, k, :, None] * v.index_select(0, i))
+        out = weighted_neighbour_sum(v, weight, cached_pairs(x.manager, x.stride, self.kernel_size))
         return x.replace(self.out(out.reshape(-1, self.channels)))
 
 
