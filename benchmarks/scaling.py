@@ -23,6 +23,17 @@ import time
 CONFIGS = [(16, 1024), (64, 1024), (128, 1024), (256, 1024), (16, 2048), (16, 4096)]
 
 
+def demo_model_kwargs() -> dict:
+    """The demo network's arguments, read from its config so that this benchmark follows it."""
+    from pathlib import Path
+
+    import yaml
+
+    cfg = yaml.safe_load((Path(__file__).resolve().parent.parent / "conf" / "backbone" / "pointnetvlad_small.yaml")
+                         .read_text())["model"]
+    return {k: v for k, v in cfg.items() if k != "_target_"}
+
+
 def one(batch: int, points: int, model: str, threads: int, reps: int) -> dict:
     import torch
 
@@ -30,7 +41,7 @@ def one(batch: int, points: int, model: str, threads: int, reps: int) -> dict:
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    net = PointNetVLAD() if model == "paper" else PointNetVLAD(feature_dim=256, num_clusters=16)
+    net = PointNetVLAD() if model == "paper" else PointNetVLAD(**demo_model_kwargs())
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
     clouds = torch.rand(batch, points, 3) * 2 - 1
     times = []
