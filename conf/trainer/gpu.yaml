@@ -3,7 +3,7 @@ _target_: lightning.Trainer
 max_epochs: 60
 accelerator: gpu
 devices: 1
-precision: 32-true          # or bf16-mixed: benchmarks/gpu_check.py measures its speed-up and its rounding on the dense backbone
+precision: 32-true          # or bf16-mixed: benchmarks/gpu_check.py measures its speed-up on MinkLoc3D KDF+ and on the dense backbone
 num_nodes: 1
 strategy: auto
 enable_progress_bar: true
