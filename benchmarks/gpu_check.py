@@ -236,10 +236,13 @@ def main() -> None:
                         print(f"engine {engine}: KDF+ on MinkLoc3D, {label}: failed "
                               f"({type(err).__name__}: {str(err).splitlines()[0][:200]})")
                         continue
-                    base = base_rate.setdefault(engine, res["domain2_clouds_per_s"])
+                    if precision == "32-true" and not compiled:
+                        base_rate[engine] = res["domain2_clouds_per_s"]
+                    base = base_rate.get(engine)  # absent when the fp32 run failed: no ratio to print
+                    speedup = f", speed-up {res['domain2_clouds_per_s'] / base:.2f}x vs fp32" if base else ""
                     print(f"engine {engine}: KDF+ on MinkLoc3D, {label}: " + ", ".join(
                         f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in res.items())
-                        + f", speed-up {res['domain2_clouds_per_s'] / base:.2f}x vs fp32", flush=True)  # fmt: skip
+                        + speedup, flush=True)  # fmt: skip
     print(f"dense check: PointNetVLAD{' (small)' if args.dense_small else ''}, {args.dense_batch} x "
           f"{args.num_points} points, median of {args.dense_steps} steps")
     for line in dense_check(device, args.dense_batch, args.num_points, args.dense_steps, not args.no_compile,
