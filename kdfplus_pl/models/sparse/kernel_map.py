@@ -54,14 +54,12 @@ def neighbour_table(manager: CoordinateManager, stride: int, kernel_size: int) -
     inside = cand < n
     cand = cand.clamp(max=n - 1)
     diff = keys[cand] - centre[:, None, :]
-    hit = inside & (diff >= -reach) & (diff <= reach)
-    # The candidate's offset index from its z distance; different candidates of a voxel's column are
-    # different keys, so no two land on the same (offset, voxel).
-    d = torch.arange(k * k, device=keys.device)[:, None, None] * k + torch.div(diff + reach, stride,
-                                                                              rounding_mode="floor")
-    voxel = torch.arange(n, device=keys.device).expand_as(cand)
+    col, j, voxel = torch.nonzero(inside & (diff >= -reach) & (diff <= reach), as_tuple=True)
+    # The hit's offset index from its column and z distance; different candidates of a voxel's column
+    # are different keys, so no two land on the same (offset, voxel).
+    d = col * k + torch.div(diff[col, j, voxel] + reach, stride, rounding_mode="floor")
     table = keys.new_full((k**3, n), -1)
-    table[d[hit], order[voxel[hit]]] = order[cand[hit]]  # back to the voxels' own row order
+    table[d, order[voxel]] = order[cand[col, j, voxel]]  # back to the voxels' own row order
     return table
 
 
