@@ -61,10 +61,14 @@ def validate_config(cfg: DictConfig) -> None:
     points = cfg.data.preprocess.num_points
     _check(isinstance(points, int) and points >= 16, f"data.preprocess.num_points={points!r}: a backbone needs at "
            "least 16 points a cloud (BatchNorm over points, NetVLAD clusters, voxels); the paper uses 4096.")
-    if cfg.backbone.name in ("minkloc3d", "casspr") and points < 1024:
-        warnings.warn(f"backbone={cfg.backbone.name} with data.preprocess.num_points={points}: at 0.01 voxels so few points "
-                      "leave isolated voxels and the sparse convolutions see little structure (docs/backbones.md: "
-                      "MinkLoc3D reached 25 R@1 at 512 points, 58.5 at 4096). Use 4096 points.", stacklevel=2)
+    voxel = cfg.backbone.get("model", {}).get("voxel_size")
+    if voxel is not None and points < 1024 and voxel < 0.05:
+        # ~2 points per occupied voxel is the published occupancy (4096 points at 0.01); far below it
+        # the 3^3 and 5^3 kernels see isolated voxels (docs/backbones.md, the voxel probe).
+        warnings.warn(f"backbone={cfg.backbone.name} with data.preprocess.num_points={points} at {voxel} voxels: so few "
+                      "points leave isolated voxels and the sparse convolutions see little structure (docs/backbones.md: "
+                      "MinkLoc3D reached 28.9 R@1 after the first step at 512 points and 0.01 voxels, 68.6 at 0.08). "
+                      "Use 4096 points, or the backbone=minkloc3d_small / casspr_small presets (0.08 voxels).", stacklevel=2)
     steps = cfg.checkpoint.get("every_n_train_steps")
     _check(steps is None or (isinstance(steps, int) and steps >= 1),
            f"checkpoint.every_n_train_steps={steps!r} must be null (one checkpoint per epoch) or an integer >= 1.")

@@ -132,3 +132,12 @@ def test_too_few_points_for_a_backbone(compose_cfg, tmp_path):
         from kdfplus_pl.config import validate_config
 
         validate_config(compose_cfg("backbone=minkloc3d"))
+    # The small presets keep the published occupancy (0.08 voxels for few points): no warning.
+    import warnings
+
+    for name in ("minkloc3d_small", "casspr_small"):
+        cfg = compose_cfg(f"backbone={name}")
+        assert cfg.backbone.name == name and cfg.backbone.model.voxel_size == 0.08
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            validate_config(cfg)
