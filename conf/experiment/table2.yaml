@@ -1,6 +1,7 @@
 # @package _global_
-# The paper's Table II layout on the embedded benchmark: every method × seeds (× backbones once
-# MinkLoc3D and CASSPR land), each one protocol run with the `results` preset (a Hydra multirun):
+# The paper's Table II layout on the embedded benchmark: every method × seeds, each one protocol run
+# with the `results` preset (a Hydra multirun). The other backbones' columns at the same scale:
+#   kdfplus-train experiment=table2 backbone=minkloc3d_small      (or casspr_small; docs/backbones.md)
 #   kdfplus-train experiment=table2                               (sequential)
 #   kdfplus-train experiment=table2 hydra/launcher=parallel       (2 runs at a time on this machine)
 #   kdfplus-report outputs/results/*/results.json --figures docs/figures
