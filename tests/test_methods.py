@@ -260,3 +260,21 @@ def test_loss_head_mse_reaches_the_backbone_unless_its_input_is_detached(compose
     module.loss_head(captured["gem"]).pow(2).mean().backward()
     backbone_grad = sum(float(p.grad.abs().sum()) for p in module.backbone.parameters() if p.grad is not None)
     assert (backbone_grad > 0) is (not detach)
+
+
+def test_fusion_probe_reproduces_the_protocols_fused_model(compose_cfg, tiny_stores, tmp_path):
+    """tools/fusion_probe.py rebuilds the boundary from the domain checkpoint: at the method's α it
+    scores exactly what the protocol recorded; at α = 0 it is the unfused student."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fusion_probe", Path(__file__).parents[1] / "tools" / "fusion_probe.py")
+    fusion_probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fusion_probe)
+    summary = run(compose_cfg(f"output.root={tmp_path}", "method=kdf", *TINY_MEM, "protocol.stop_after=2", "eval.untrained=false"))
+    run_dir = Path(summary["run_dir"])
+    recorded = json.loads((run_dir / "results.json").read_text())["recall_at_1"][1][:2]
+    rows = fusion_probe.probe(run_dir, 1, [0.5, 0.0])
+    assert rows[0]["recall"] == pytest.approx(recorded, abs=1e-9)
+    assert rows[0]["bn"] == "fused" and rows[1]["alpha"] == 0.0 and len(rows[1]["recall"]) == 2
+    with pytest.raises(ConfigError, match="holds no teacher"):
+        fusion_probe.probe(run_dir, 0, [0.5])
