@@ -12,11 +12,14 @@ TORCH  ?= torch==2.13.0
 
 RESULT_METHODS   ?= finetune lwf ewc incloud ccl micl kdf kdf_plus incloud_plus micl_plus ccl_contrastive
 RESULT_SEEDS     ?= 0 1 2
+# The columns of Table II at the results scale (512 points): MinkLoc3D on 0.08 voxels (docs/backbones.md);
+# add casspr_small for the third (about 25 min a run here).
+RESULT_BACKBONES ?= pointnetvlad_small minkloc3d_small
 RESULT_ABLATIONS ?= kdf_plus_random_sampling kdf_plus_no_rehearsal kdf_plus_mix kdf_plus_max_replacement
-# Table V's backbone: the paper's MinkLoc3D (about 3x slower on a CPU); docs/results.md's rows ran on
-# pointnetvlad_small (`make results ABLATION_BACKBONE=pointnetvlad_small`), over the same seeds.
-ABLATION_BACKBONE ?= minkloc3d
-ABLATION_SEEDS   ?= 0
+# Table V's backbone: MinkLoc3D as in the paper, at the results scale; docs/results.md has it on both
+# minkloc3d_small and pointnetvlad_small (`make results ABLATION_BACKBONE=pointnetvlad_small`).
+ABLATION_BACKBONE ?= minkloc3d_small
+ABLATION_SEEDS   ?= 0 1 2
 
 help:  ## list the targets
 	@grep -E '^[a-z]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*##/\t/'
@@ -45,9 +48,9 @@ bench: setup  ## print training throughput, neighbour-search and backbone ratios
 	$(BIN)/python benchmarks/neighbour_search.py
 	$(BIN)/python benchmarks/backbones.py
 
-results: setup  ## the tables of docs/results.md: every method × seeds, then Table V's rows (on MinkLoc3D unless ABLATION_BACKBONE says otherwise)
-	set -e; for m in $(RESULT_METHODS); do for s in $(RESULT_SEEDS); do \
-	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results method=$$m seed=$$s; done; done
+results: setup  ## the tables of docs/results.md: every backbone × method × seed, then Table V's rows (on minkloc3d_small unless ABLATION_BACKBONE says otherwise)
+	set -e; for b in $(RESULT_BACKBONES); do for m in $(RESULT_METHODS); do for s in $(RESULT_SEEDS); do \
+	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results backbone=$$b method=$$m seed=$$s; done; done; done
 	set -e; for m in kdf_plus $(RESULT_ABLATIONS); do for s in $(ABLATION_SEEDS); do \
 	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results backbone=$(ABLATION_BACKBONE) method=$$m seed=$$s; done; done
 	$(BIN)/kdfplus-report --collect docs/results outputs/results/*/results.json
