@@ -46,7 +46,8 @@ def test_tag_keeps_variants_of_one_preset_apart(tmp_path, capsys):
 def test_paper_layout_bold_best_csv_and_figures(tmp_path, capsys):
     files = []
     for i, (m, b, mr, f) in enumerate([("kdf_plus", "pnv", 60.0, 1.0), ("finetune", "pnv", 50.0, 8.0),
-                                       ("kdf_plus", "mink", 70.0, 2.0), ("finetune", "mink", 72.0, 9.0)]):
+                                       ("kdf_plus", "mink", 70.0, 2.0), ("finetune", "mink", 72.0, 9.0),
+                                       ("lwf", "pnv", 66.0, 0.5)]):
         r = _result(m, 0, mr, f)
         r["backbone"] = b
         p = tmp_path / f"r{i}.json"
@@ -54,10 +55,12 @@ def test_paper_layout_bold_best_csv_and_figures(tmp_path, capsys):
         files.append(str(p))
     main([*files, "--csv", str(tmp_path / "t.csv"), "--figures", str(tmp_path / "fig")])
     out = capsys.readouterr().out
-    # Best per column in bold: finetune wins mR@1 on mink; kdf_plus everything else, overall 65 vs 61.
-    assert "| kdf_plus | 70.00 | **2.00** | **60.00** | **1.00** | **65.00** | **1.50** |" in out
+    # Best per column in bold: finetune wins mR@1 on mink, lwf the pnv columns; kdf_plus the rest, overall 65 vs 61.
+    assert "| kdf_plus | 70.00 | **2.00** | 60.00 | 1.00 | **65.00** | **1.50** |" in out
     assert "| finetune | **72.00** | 9.00 | 50.00 | 8.00 | 61.00 | 8.50 |" in out
+    # lwf ran on pnv only: best there, but no overall mean (its 66 on one column would outrank 65).
+    assert "| lwf | — | — | **66.00** | **0.50** | — | — |" in out
     rows = (tmp_path / "t.csv").read_text().splitlines()
-    assert rows[0].startswith("method,mink mR@1") and len(rows) == 3
+    assert rows[0].startswith("method,mink mR@1") and len(rows) == 4
     for name in ("recall_matrices.png", "first_domain_curves_pnv.png", "first_domain_curves_mink.png"):
         assert (tmp_path / "fig" / name).read_bytes()[:4] == b"\x89PNG"
