@@ -83,9 +83,8 @@ def paper_table(results: list[dict[str, Any]]) -> tuple[str, list[list[str]]]:
     means = {(m, b, k): _mean([r[k] for r in groups.get((m, b), [])]) for m in methods for b, k in cols}
     # The overall mean is over every backbone of the table, so only a method run on all of them has one:
     # a mean over a subset would rank it against others on easier columns (the paper's overall is over all three).
-    overall = {(m, k): (_mean([means[(m, b, k)] for b in backbones])
-                        if all(means[(m, b, k)] is not None for b in backbones) else None)
-               for m in methods for k in ("mean_recall_at_1", "forgetting")}
+    per_backbone = {(m, k): [means[(m, b, k)] for b in backbones] for m in methods for k in ("mean_recall_at_1", "forgetting")}
+    overall = {key: None if None in vals else statistics.mean(vals) for key, vals in per_backbone.items()}
     best = {}
     for key in [*cols, *[("overall", k) for k in ("mean_recall_at_1", "forgetting")]]:
         vals = {m: (overall[(m, key[1])] if key[0] == "overall" else means[(m, *key)]) for m in methods}

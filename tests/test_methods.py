@@ -264,7 +264,7 @@ def test_loss_head_mse_reaches_the_backbone_unless_its_input_is_detached(compose
 
 def test_fusion_probe_reproduces_the_protocols_fused_model(compose_cfg, tiny_stores, tmp_path):
     """tools/fusion_probe.py rebuilds the boundary from the domain checkpoint: at the method's α it
-    scores exactly what the protocol recorded; at α = 0 it is the unfused student."""
+    scores exactly what the protocol recorded; a step without a teacher is refused by name."""
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("fusion_probe", Path(__file__).parents[1] / "tools" / "fusion_probe.py")

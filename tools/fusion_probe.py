@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import OmegaConf
+from torch.optim.swa_utils import update_bn
 
+from kdfplus_pl.checkpoints import load_checked
 from kdfplus_pl.config import domain_configs
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.errors import ConfigError
@@ -34,19 +36,6 @@ def _prefixed(state: dict, prefix: str) -> dict:
     return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
 
 
-@torch.no_grad()
-def recompute_batchnorm(backbone: torch.nn.Module, clouds: torch.Tensor, batch: int = 32) -> None:
-    """Re-estimate every BatchNorm's running statistics as the plain average over ``clouds``."""
-    norms = [m for m in backbone.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None  # cumulative average, not an exponential one
-    backbone.train()
-    for i in range(0, len(clouds), batch):
-        backbone(clouds[i:i + batch])
-    backbone.eval()
-
-
 def probe(run_dir: Path, step: int, alphas: list[float], recompute_bn: bool = False,
           bn_clouds: int = 512) -> list[dict]:
     """One row per (α, statistics): ``{"alpha", "bn", "recall"}`` with Recall@1 per domain 0..step."""
@@ -55,7 +44,10 @@ def probe(run_dir: Path, step: int, alphas: list[float], recompute_bn: bool = Fa
     if not found:
         raise ConfigError(f"{run_dir}/domains/{step}_*/last.ckpt not found: the probe needs the checkpoint "
                           "Lightning writes at the end of that domain (run without fast_dev_run).")
-    state = torch.load(found[0], map_location="cpu", weights_only=False)["state_dict"]
+    try:
+        state = load_checked(found[0])["state_dict"]  # the sha256 recorded when it was written, weights only
+    except ValueError as err:
+        raise ConfigError(f"{found[0]} cannot be read: {err}. Rerun that domain to rewrite it.") from err
     teacher_state = _prefixed(state, "teacher.")
     if not teacher_state:
         raise ConfigError(f"{found[0]} holds no teacher: step {step} of method={cfg.method.name} had none "
@@ -73,8 +65,8 @@ def probe(run_dir: Path, step: int, alphas: list[float], recompute_bn: bool = Fa
         for bn in ([False, True] if recompute_bn else [False]):
             module.backbone.load_state_dict(student_state)
             fuse_into(module.backbone, teacher, a)
-            if bn:
-                recompute_batchnorm(module.backbone, clouds)
+            if bn:  # every BatchNorm's statistics re-estimated as a plain average over the clouds
+                update_bn(clouds.split(32), module.backbone)
             module.backbone.eval()
             recall = [float(evaluate_domain(module, s, cfg.eval.batch_size, False)["recall_at_1"]) for s in stores]
             rows.append({"alpha": a, "bn": "recomputed" if bn else "fused", "recall": recall})
