@@ -91,11 +91,19 @@ def test_inclusion_frequencies_match_successive_sampling_not_k_times_p():
     assert np.abs(exact - naive).max() > 0.1  # the naive k·p_i would be measurably wrong
 
 
-def test_loss_weights_are_positive_and_floored():
-    pred = np.array([-50.0, 0.0, 0.5, 10.0])
+def test_loss_weights_are_proportional_to_predictions_and_floored():
+    """p_i = L̂_i / Σ L̂_j (the paper's formula) above the floor; predictions ≤ 0 get the floor, not zero."""
+    pred = np.array([-50.0, 0.0, 0.05, 0.1, 0.2, 0.4])
     w = loss_weights(pred, floor=0.01)
-    assert np.all(w > 0) and w[0] == pytest.approx(0.01 * np.mean(np.log1p(np.exp(np.clip(pred, -50, 50)))), rel=0.05)
-    assert w[3] > w[2] > w[1]
+    mean = np.clip(pred, 0, None).mean()
+    assert w[0] == w[1] == pytest.approx(0.01 * mean)
+    # Typical triplet losses (0–0.5) keep their ratios: 0.4 is drawn 8× as often as 0.05.
+    assert w[2:] == pytest.approx([0.05, 0.1, 0.2, 0.4])
+    assert w[5] / w[2] == pytest.approx(8.0)
+
+
+def test_loss_weights_of_an_untrained_head_are_uniform():
+    assert np.array_equal(loss_weights(np.array([-1.0, -0.2, 0.0])), np.ones(3))
 
 
 def test_selected_pairs_are_positives_and_anchors_distinct():

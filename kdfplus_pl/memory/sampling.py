@@ -6,10 +6,13 @@
 probability p_i = L̂_i / Σ_j L̂_j over the anchors not yet chosen, L̂ the loss
 head's prediction. Successive sampling of that kind is exactly the
 Gumbel-top-k trick (Efraimidis & Spirakis): keys log L̂_i + Gumbel noise, keep
-the k largest — one vectorised draw instead of k renormalisations. Most
-triplet targets are exactly 0, so predictions are made positive with softplus
-and floored at ``floor`` × their mean, or p would collapse onto a few samples
-and lose the coverage the paper wants.
+the k largest — one vectorised draw instead of k renormalisations. L̂ is the
+prediction itself, clipped at 0 (the head's output is unbounded) and floored at
+``floor`` × its mean: most triplet targets are exactly 0, and a cloud whose
+prediction is 0 would otherwise never be drawn, so the floor keeps every cloud
+reachable without flattening the paper's proportionality above it. (Sessions
+1–9 mapped predictions through softplus first; on triplet losses of 0–0.5 that
+is 0.69–0.97, a near-uniform draw: docs/methods.md.)
 
 The stored partner of a chosen anchor is a random true positive (seeded),
 preferring clouds not already chosen, as InCloud never reuses a cloud.
@@ -18,15 +21,20 @@ preferring clouds not already chosen, as InCloud never reuses a cloud.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from kdfplus_pl.data.tuples import Csr
 
 
 def loss_weights(predicted: np.ndarray, floor: float = 0.01) -> np.ndarray:
-    """Positive sampling weights from predicted losses: softplus, floored at ``floor`` × mean."""
-    w = torch.nn.functional.softplus(torch.as_tensor(predicted, dtype=torch.float64)).numpy()
-    return np.maximum(w, floor * w.mean())
+    """Sampling weights ∝ the predicted losses (clipped at 0), floored at ``floor`` × their mean.
+
+    All predictions ≤ 0 (an untrained head) leave nothing to be proportional to: the draw is uniform.
+    """
+    w = np.clip(np.asarray(predicted, np.float64), 0.0, None)
+    mean = w.mean() if w.size else 0.0
+    if not mean > 0:
+        return np.ones_like(w)
+    return np.maximum(w, floor * mean)
 
 
 def successive_sample(weights: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
