@@ -53,7 +53,7 @@ results: setup  ## the tables of docs/results.md: every backbone × method × se
 	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results backbone=$$b method=$$m seed=$$s; done; done; done
 	set -e; for m in kdf_plus $(RESULT_ABLATIONS); do for s in $(ABLATION_SEEDS); do \
 	  WANDB_MODE=disabled $(BIN)/kdfplus-train experiment=results backbone=$(ABLATION_BACKBONE) method=$$m seed=$$s; done; done
-	$(BIN)/kdfplus-report --collect docs/results outputs/results/*/results.json
+	$(BIN)/kdfplus-report --collect docs/results --keep-newest outputs/results/*/results.json
 
 clean:  ## remove outputs and prepared data (not the venv)
 	rm -rf outputs data_cache

@@ -49,9 +49,7 @@ def _fmt(values: list[float]) -> str:
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for r in results:
-        groups.setdefault((r["method"], r["backbone"]), []).append(r)
+    groups = _groups(results)
     lines = ["| method | backbone | seeds | mR@1 ↑ | F ↓ (paper) | F (common) | R@1 after training, per domain |",
              "|---|---|---|---|---|---|---|"]
     for (method, backbone), rs in sorted(groups.items()):
@@ -67,6 +65,32 @@ def _groups(results):
     for r in results:
         groups.setdefault((r["method"], r["backbone"]), []).append(r)
     return groups
+
+
+def one_run_per_seed(results: list[dict[str, Any]], files: list[str], keep_newest: bool) -> list[dict[str, Any]]:
+    """Refuse two runs of one (method, backbone, seed): averaged, they would count as two seeds.
+
+    A stale run of an older config, or a variant such as another ω, lands there easily; ``keep_newest``
+    keeps the file modified last instead, and says which it dropped.
+    """
+    import sys
+
+    chosen: dict[tuple, int] = {}
+    for i, r in enumerate(results):
+        key = (r["method"], r["backbone"], r["seed"])
+        j = chosen.get(key)
+        if j is None:
+            chosen[key] = i
+            continue
+        if not keep_newest:
+            raise SystemExit(
+                f"kdfplus-report: error: {files[j]} and {files[i]} are both {key[0]} on {key[1]}, seed {key[2]}; "
+                "pass one of them, --tag a variant apart (e.g. --tag _w0.01), or --keep-newest")
+        newer, older = (i, j) if Path(files[i]).stat().st_mtime >= Path(files[j]).stat().st_mtime else (j, i)
+        print(f"kdfplus-report: keeping {files[newer]}, dropping {files[older]} (same method, backbone and seed)",
+              file=sys.stderr)
+        chosen[key] = newer
+    return [results[i] for i in sorted(chosen.values())]
 
 
 def _mean(values):
@@ -139,6 +163,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--collect", help="folder to keep trimmed copies in (named method-backbone-seedN.json)")
     ap.add_argument("--tag", help="appended to each run's method name, to keep variants of one preset apart "
                                   "(e.g. --tag _w0.01 for a run with method.rehearsal.weight=0.01)")
+    ap.add_argument("--keep-newest", action="store_true",
+                    help="of two runs with the same method, backbone and seed keep the newer file (default: refuse)")
     ap.add_argument("--csv", help="also write the Table II layout as CSV here")
     ap.add_argument("--figures", help="folder for the heat-map grid and the first-domain curves (PNG)")
     args = ap.parse_args(argv)
@@ -148,6 +174,7 @@ def main(argv: list[str] | None = None) -> None:
         results.append(trim(r) if "config" in r else r)
         if args.tag:
             results[-1]["method"] = f"{results[-1]['method']}{args.tag}"
+    results = one_run_per_seed(results, args.files, args.keep_newest)
     if args.collect:
         out = Path(args.collect)
         out.mkdir(parents=True, exist_ok=True)

@@ -64,3 +64,23 @@ def test_paper_layout_bold_best_csv_and_figures(tmp_path, capsys):
     assert rows[0].startswith("method,mink mR@1") and len(rows) == 4
     for name in ("recall_matrices.png", "first_domain_curves_pnv.png", "first_domain_curves_mink.png"):
         assert (tmp_path / "fig" / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_two_runs_of_one_seed_are_refused_or_the_newest_kept(tmp_path, capsys):
+    """A stale run beside a fresh one must not count as a second seed."""
+    import os
+
+    import pytest
+
+    files = []
+    for i, mr in enumerate((44.0, 73.0)):  # an old config's run, then the current one
+        (tmp_path / f"run{i}").mkdir()
+        files.append(tmp_path / f"run{i}" / "results.json")
+        files[-1].write_text(json.dumps(_result("finetune", 0, mr, 1.0)))
+        os.utime(files[-1], (1000 + i, 1000 + i))
+    with pytest.raises(SystemExit, match=r"run0.*run1.*finetune on pnv, seed 0.*--keep-newest"):
+        main([str(f) for f in files])
+    main([*map(str, files), "--keep-newest"])
+    captured = capsys.readouterr()
+    assert "| finetune | pnv | 1 | 73.00 |" in captured.out
+    assert "dropping" in captured.err and "run0" in captured.err

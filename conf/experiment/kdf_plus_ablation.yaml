@@ -1,11 +1,11 @@
 # @package _global_
 # The paper's Table V: full KDF+ and its four ablations, one protocol run each (a Hydra multirun):
 #   kdfplus-train experiment=kdf_plus_ablation            (add experiment-wide overrides as usual)
-# On MinkLoc3D, as the paper ran it, with the `results` preset's schedule (6 epochs per domain, 512
+# On MinkLoc3D (minkloc3d_small: 0.08 voxels for 512 points, docs/backbones.md), as the paper ran it, with the `results` preset's schedule (6 epochs per domain, 512
 # points; docs/results.md); `backbone=pointnetvlad_small` gives the same rows on the demo's network.
 defaults:
   - results
-  - override /backbone: minkloc3d
+  - override /backbone: minkloc3d_small
   - override /method: kdf_plus
   - _self_
 
