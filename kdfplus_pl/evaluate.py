@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 
-import torch
 from omegaconf import DictConfig
 
+from kdfplus_pl.checkpoints import load_checked
 from kdfplus_pl.config import domain_configs
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.errors import DataError
@@ -21,8 +21,17 @@ def evaluate_run(cfg: DictConfig) -> dict[str, dict[str, float]]:
             f"no finished step in {run_dir} (progress.json is missing). Fix: pass the same overrides as the "
             "training run, or output.run_dir=<its folder>."
         )
-    step = json.loads(progress.read_text())["completed"]
-    state = torch.load(run_dir / "protocol" / f"step_{step}.pt", map_location="cpu", weights_only=True)
+    try:
+        step = int(json.loads(progress.read_text())["completed"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{progress} is unreadable ({exc}). Fix: rerun kdfplus-train with the run's overrides; "
+                        "it resumes from the protocol checkpoints present and rewrites it.") from exc
+    path = run_dir / "protocol" / f"step_{step}.pt"
+    try:
+        state = load_checked(path)  # sha256 and a weights-only load
+    except (ValueError, OSError) as exc:
+        raise DataError(f"protocol checkpoint {path} is damaged or missing ({exc}). Fix: rerun kdfplus-train with "
+                        f"the run's overrides; it sets the file aside and redoes step {step + 1}.") from exc
     module = build_module(cfg)
     module.load_state_dict(state["module"])
     scores = {}

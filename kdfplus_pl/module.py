@@ -282,11 +282,16 @@ class ContinualLPRModule(L.LightningModule):
             "domain_id": self.domain_id,
             "step_offset": self.step_offset,
             "parts": [p.state_dict() for p in self.parts],
+            # A mid-domain resume keeps counting from here: results.json reports every skipped step.
+            "nonfinite_steps": self.nonfinite_steps,
+            "nonfinite_streak": self.nonfinite_streak,
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         state = checkpoint.get("kdfplus", {})
         self.domain_id = state.get("domain_id", self.domain_id)
         self.step_offset = state.get("step_offset", self.step_offset)
+        self.nonfinite_steps = int(state.get("nonfinite_steps", self.nonfinite_steps))
+        self.nonfinite_streak = int(state.get("nonfinite_streak", self.nonfinite_streak))
         for part, s in zip(self.parts, state.get("parts", [])):
             part.load_state_dict(s)

@@ -129,8 +129,30 @@ def evaluate_domain(module: ContinualLPRModule, store: DomainStore, batch_size: 
     return domain_recall(emb, store)
 
 
+def instantiate_backbone(cfg: DictConfig) -> torch.nn.Module:
+    """The backbone of ``cfg``; a key it does not take is a ConfigError naming its preset."""
+    from hydra.errors import InstantiationException
+
+    try:
+        return instantiate(cfg.backbone.model)
+    except InstantiationException as e:
+        raise ConfigError(f"backbone.model (backbone={cfg.backbone.name}): {e.__cause__ or e}. Check the keys "
+                          f"against conf/backbone/{cfg.backbone.name}.yaml.") from e
+
+
+def check_buildable(cfg: DictConfig) -> None:
+    """The method and the backbone build from ``cfg``: a typo fails here, before hours of data preparation.
+
+    The backbone is built on the meta device (no memory, no weights, no RNG state that matters: the run
+    seeds itself right before building the real one).
+    """
+    build_method(OmegaConf.to_container(cfg.method, resolve=True))
+    with torch.device("meta"):
+        instantiate_backbone(cfg)
+
+
 def build_module(cfg: DictConfig) -> ContinualLPRModule:
-    backbone = instantiate(cfg.backbone.model)
+    backbone = instantiate_backbone(cfg)
     method = build_method(OmegaConf.to_container(cfg.method, resolve=True))
     return ContinualLPRModule(
         backbone,
@@ -305,6 +327,7 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
     check_config_unchanged(run_dir, OmegaConf.to_container(cfg, resolve=True), NON_RESULT_KEYS)
     atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
+    check_buildable(cfg)
     # All stores first: a bad folder or an empty domain fails before any training.
     stores = []
     for d in domains:

@@ -67,3 +67,15 @@ def test_store_of_an_older_format_says_to_rebuild(tmp_path):
 def test_unknown_evaluation_protocol_is_named(tmp_path):
     with pytest.raises(DataError, match=r"evaluation kind 'cross' is not one of"):
         _toy(tmp_path, evaluation={"kind": "cross"})
+
+
+@pytest.mark.parametrize("override,match", [
+    ("method=kdf_plus method.sampling=bogus", r"sampling"),
+    ("backbone=minkloc3d_small +backbone.model.bogus=1", r"backbone.model \(backbone=minkloc3d_small\).*bogus.*conf/backbone/minkloc3d_small.yaml"),
+])
+def test_method_and_backbone_typos_fail_before_any_data_is_prepared(compose_cfg, tmp_path, override, match, capsys):
+    """On real data preparing the domains takes hours: a typo in the method or backbone must not wait for it."""
+    with pytest.raises(ConfigError, match=match):
+        run(compose_cfg(f"output.root={tmp_path / 'out'}", f"data.root={tmp_path / 'data'}", *override.split()))
+    assert "preparing domain" not in capsys.readouterr().out
+    assert not (tmp_path / "data").exists() or not any((tmp_path / "data").rglob("*.npy"))

@@ -114,6 +114,7 @@ def test_loss_head_target_detached_input_not():
         ({"memory": None}, "method.memory is not set"),
         ({"replay": "sometimes"}, "replay='sometimes' is unknown"),
         ({"loss_head": {"hidden": 128, "detach_inptu": True}}, "unknown keys \\['detach_inptu'\\]"),
+        ({"rehersal": {"enabled": True}}, r"method.rehersal is not a method setting \(did you mean method.rehearsal\?\)"),
     ],
 )
 def test_impossible_compositions_fail_at_composition(compose_cfg, override, match):

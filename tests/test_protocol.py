@@ -112,6 +112,27 @@ def test_eval_command_scores_the_latest_model(full_run):
     assert [scores[d]["recall_at_1"] for d in summary["domains"]] == pytest.approx(last_row)
 
 
+def test_eval_command_names_a_damaged_checkpoint(full_run, tmp_path):
+    """A truncated step checkpoint is a DataError naming the file and the fix, not a stack trace."""
+    import shutil
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    from kdfplus_pl.errors import DataError
+    from kdfplus_pl.evaluate import evaluate_run
+
+    summary, cfg = full_run
+    copy = tmp_path / "run"
+    shutil.copytree(Path(summary["run_dir"]) / "protocol", copy / "protocol")
+    shutil.copy(Path(summary["run_dir"]) / "progress.json", copy / "progress.json")
+    last = copy / "protocol" / "step_3.pt"
+    last.write_bytes(last.read_bytes()[:1000])
+    cfg = OmegaConf.merge(cfg, {"output": {"run_dir": str(copy)}})
+    with pytest.raises(DataError, match=r"step_3\.pt is damaged or missing .*sha256.*rerun kdfplus-train"):
+        evaluate_run(cfg)
+
+
 def test_joint_mode_trains_once_on_every_domain(compose_cfg, tiny_stores, tmp_path):
     """protocol.mode=joint: one training stage over all domains; every row of R is the joint model's scores."""
     summary = run(compose_cfg(f"output.root={tmp_path}", "protocol.mode=joint", "eval.untrained=false"))

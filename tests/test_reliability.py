@@ -79,6 +79,20 @@ def test_nan_loss_step_is_skipped_and_counted(compose_cfg, tiny_stores, tmp_path
     assert res["nonfinite_steps_skipped"] == 1 and res["recall_at_1"][0][0] is not None
 
 
+def test_skipped_step_counts_survive_a_mid_domain_resume(compose_cfg):
+    """The counters travel in Lightning's checkpoint, so a resumed domain does not report fewer skips."""
+    from kdfplus_pl.protocol import build_module
+
+    cfg = compose_cfg(*ONE)
+    module = build_module(cfg)
+    module.nonfinite_steps, module.nonfinite_streak = 3, 1
+    ckpt: dict = {}
+    module.on_save_checkpoint(ckpt)
+    resumed = build_module(cfg)
+    resumed.on_load_checkpoint(ckpt)
+    assert (resumed.nonfinite_steps, resumed.nonfinite_streak) == (3, 1)
+
+
 def test_persistent_nan_loss_stops_naming_the_term(compose_cfg, tiny_stores, tmp_path, monkeypatch):
     _nan_after(monkeypatch, 1, 10**9)
     with pytest.raises(TrainingDiverged, match=r"NaN or infinite for 2 steps in a row.*term\(s\): pr\. Fix: lower optim.lr"):

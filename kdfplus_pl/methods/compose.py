@@ -26,6 +26,9 @@ from kdfplus_pl.methods.base import PARTS, MethodPart
 # sample_er: CCL's individual memory clouds; pairs_er_mix: MICL's separate memory batch of pairs (the er sampler).
 REPLAY_MODES = ("none", "er", "mix", "sample_er", "pairs_er_mix")
 SAMPLINGS = ("random", "loss_aware")
+# Every key a method block may have: a misspelt one (``rehersal:``) would otherwise train without the part.
+METHOD_KEYS = ("name", "distill", "rehearsal", "fusion", "replay", "memory", "sampling", "sampling_floor",
+               "loss_head", "pr_on", "memory_forward")
 
 
 @dataclass
@@ -66,6 +69,12 @@ def build_method(cfg: dict[str, Any]) -> Method:
     cfg = dict(cfg or {})
     name = cfg.get("name") or "unnamed"
     where = f"method '{name}'"
+    for key in sorted(set(cfg) - set(METHOD_KEYS)):
+        import difflib
+
+        near = difflib.get_close_matches(key, METHOD_KEYS, n=1)
+        raise ConfigError(f"{where}: method.{key} is not a method setting" + (f" (did you mean method.{near[0]}?)" if near
+                          else "") + f". A method block takes {', '.join(METHOD_KEYS)} (docs/methods.md).")
     parts: list[MethodPart] = []
     distill = dict(cfg.get("distill") or {})
     dname = distill.pop("name", None)
