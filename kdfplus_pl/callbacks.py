@@ -42,6 +42,12 @@ class BatchExpansion(L.Callback):
             self.nonzero += int(outputs.get("num_nonzero", 0))
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
+        if trainer.world_size > 1:  # every rank must grow together, so they decide on the whole epoch's counts
+            import torch
+
+            counts = torch.tensor([self.triplets, self.nonzero], dtype=torch.float64, device=pl_module.device)
+            counts = trainer.strategy.reduce(counts, reduce_op="sum")
+            self.triplets, self.nonzero = (int(c) for c in counts.tolist())
         ratio = self.nonzero / self.triplets if self.triplets else 1.0
         if ratio < self.threshold and self.sampler.batch_size < self.limit:
             self.sampler.batch_size = min(int(self.sampler.batch_size * self.rate), self.limit)

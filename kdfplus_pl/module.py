@@ -111,7 +111,9 @@ class ContinualLPRModule(L.LightningModule):
     def embed(self, loader, progress: bool = False, desc: str = "embedding") -> torch.Tensor:
         """Descriptors of an eval loader's samples, ordered by sample index (eval mode, no augmentation).
 
-        Gathered with a torchmetrics state, so under DDP every rank ends with all rows.
+        Collected in a torchmetrics state without syncing: the loader is not split over DDP ranks (this
+        runs outside the Trainer), so each rank that calls this has every row, and a sync would wait for
+        ranks that are not evaluating (as in the rank-0-only memory selection).
         """
         from tqdm.auto import tqdm
 
@@ -119,7 +121,7 @@ class ContinualLPRModule(L.LightningModule):
 
         was_training = self.training
         self.eval()
-        collector = EmbeddingCollector().to(self.device)
+        collector = EmbeddingCollector(sync_on_compute=False).to(self.device)
         for batch in tqdm(loader, desc=desc, leave=False, disable=not progress):
             emb = self.backbone(batch["clouds"].to(self.device), gem_rows=False)["embedding"].float()
             collector.update(emb, batch["index"].to(self.device))
@@ -250,7 +252,7 @@ class ContinualLPRModule(L.LightningModule):
 
         was_training = self.training
         self.eval()
-        collector = EmbeddingCollector().to(self.device)
+        collector = EmbeddingCollector(sync_on_compute=False).to(self.device)
         for batch in loader:
             gem = self.backbone(batch["clouds"].to(self.device))["gem"]
             collector.update(self.loss_head(gem)[:, None].float(), batch["index"].to(self.device))

@@ -46,7 +46,7 @@ from kdfplus_pl.metrics import multi_session_recall, single_session_recall
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, write_results_json
 from kdfplus_pl.run_guard import RunLock, check_config_unchanged, check_writable, checkpoint_bytes
-from kdfplus_pl.utils import atomic_write_text
+from kdfplus_pl.utils import atomic_write_text, process_rank
 
 log = logging.getLogger("kdfplus_pl")
 
@@ -310,8 +310,7 @@ def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> 
     check_writable(run_dir, checkpoint_bytes(0, False))  # a read-only or full disk fails here, not mid-run
     # A second run on this folder refuses to start. Only the launching process (rank 0) locks: the
     # other DDP ranks of the same run share the folder on purpose.
-    rank = int(os.environ.get("RANK", os.environ.get("SLURM_PROCID", os.environ.get("LOCAL_RANK", "0"))))
-    lock = RunLock(run_dir).acquire() if rank == 0 else None
+    lock = RunLock(run_dir).acquire() if process_rank() == 0 else None
     try:
         return _run_locked(cfg, run_dir, domains, on_step, t_start)
     finally:
@@ -325,7 +324,10 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
     progress_bar = bool(cfg.trainer.get("enable_progress_bar", True))
     log.info("run directory: %s", run_dir)
     check_config_unchanged(run_dir, OmegaConf.to_container(cfg, resolve=True), NON_RESULT_KEYS)
-    atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    # DDP: every rank runs this whole function on the same model; only rank 0 writes the run's files.
+    writer = process_rank() == 0
+    if writer:
+        atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
     check_buildable(cfg)
     # All stores first: a bad folder or an empty domain fails before any training.
@@ -350,7 +352,7 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
         state.untrained = [float(evaluate_domain(module, st, cfg.eval.batch_size, progress_bar)["recall_at_1"]) for st in stores]
         print("[kdfplus] untrained R@1: " + ", ".join(f"{n}={u:.1f}" for n, u in zip(names, state.untrained)), flush=True)
 
-    loggers = _make_loggers(cfg, run_dir, resume_step=state.step_offset if completed >= 0 else None)
+    loggers = _make_loggers(cfg, run_dir, resume_step=state.step_offset if completed >= 0 else None) if writer else []
     module.protocol_loggers = loggers
     log_config(loggers, OmegaConf.to_container(cfg, resolve=True))
     joint = is_joint(cfg)
@@ -362,7 +364,7 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
             log_recall_matrix(loggers, names, state.R)
             if on_step is not None:
                 on_step(t, state.R)
-        summary = _finish(cfg, state, run_dir, loggers, t_start)
+        summary = _finish(cfg, state, run_dir, loggers, t_start) if writer else {"run_dir": str(run_dir)}
     except BaseException:
         finish_loggers(loggers, "failed")
         raise
@@ -411,11 +413,16 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     trainer = instantiate(
         cfg.trainer, callbacks=callbacks, logger=False,
         default_root_dir=str(ckpt_dir), reload_dataloaders_every_n_epochs=1, plugins=plugins,
+        # Our pair sampler splits each epoch over DDP ranks itself (data/sampler.py); Lightning's
+        # DistributedSampler cannot be put into a batch sampler.
+        use_distributed_sampler=False,
     )
     resume_from = None if trainer.fast_dev_run else resume_checkpoint(ckpt_dir)
     trainer.fit(module, datamodule=dm, ckpt_path=str(resume_from) if resume_from else None)
     if trainer.interrupted:
         raise KeyboardInterrupt("training interrupted; rerun the same command to resume")
+    if trainer.world_size > 1:
+        sync_buffers(module, trainer)
     state.step_offset += int(trainer.global_step)
     state.nonfinite_steps += module.nonfinite_steps
     module.nonfinite_steps = 0
@@ -452,8 +459,24 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
               + " pairs", flush=True)
 
     state.done = t
-    save_checked(state.checkpoint(module, buffer), run_dir / "protocol" / f"step_{t}.pt")
-    atomic_write_text(run_dir / "progress.json", json.dumps({"completed": t, "domains": names}))
+    if trainer.is_global_zero:
+        save_checked(state.checkpoint(module, buffer), run_dir / "protocol" / f"step_{t}.pt")
+        atomic_write_text(run_dir / "progress.json", json.dumps({"completed": t, "domains": names}))
+    if trainer.world_size > 1:
+        trainer.strategy.barrier("protocol step saved")  # no rank starts the next step before the file is there
+
+
+def sync_buffers(module: torch.nn.Module, trainer) -> None:
+    """Rank 0's buffers (BatchNorm statistics) on every rank after a domain's fit.
+
+    DDP keeps the parameters equal but each rank's BatchNorm statistics move on its own batches after
+    DDP's last broadcast, so without this the ranks would fuse, evaluate and snapshot slightly
+    different models (measured: up to 1.9 R@1 apart on the tiny protocol).
+    """
+    import torch.distributed as dist
+
+    for b in module.buffers():
+        dist.broadcast(b.data, src=0)
 
 
 def peak_memory_mb() -> dict[str, float]:
@@ -485,7 +508,7 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
         config=OmegaConf.to_container(cfg, resolve=True),
         extra={"batch_size_history": state.batch_history, "run_dir": str(run_dir),
                "untrained_recall_at_1": state.untrained, "wall_time_s": time.perf_counter() - t_start,
-               "completed_steps": k, "protocol_domains": names,
+               "completed_steps": k, "protocol_domains": names, "train_steps": state.step_offset,
                "recall_at_1_per_group": state.per_group, "nonfinite_steps_skipped": state.nonfinite_steps,
                **peak_memory_mb()},
     )

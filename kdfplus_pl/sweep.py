@@ -152,10 +152,9 @@ def worker_id() -> str:
 
 
 def rank() -> int:
-    for key in ("RANK", "SLURM_PROCID", "LOCAL_RANK"):
-        if os.environ.get(key):
-            return int(os.environ[key])
-    return 0
+    from kdfplus_pl.utils import process_rank
+
+    return process_rank()
 
 
 class Heartbeat:

@@ -9,6 +9,15 @@ from pathlib import Path
 from kdfplus_pl.faults import fault_point
 
 
+def process_rank() -> int:
+    """This process's global DDP rank from the launcher's environment (Lightning's RANK / LOCAL_RANK,
+    srun's SLURM_PROCID), known before any Trainer exists; 0 for a single process."""
+    for key in ("RANK", "SLURM_PROCID", "LOCAL_RANK"):
+        if os.environ.get(key):
+            return int(os.environ[key])
+    return 0
+
+
 def _atomic(path: Path, write, fault: bool = True) -> None:
     """Write through ``write(f)`` into a temp file beside ``path``, fsync it, rename it into place.
 

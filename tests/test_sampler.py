@@ -50,6 +50,7 @@ def test_state_dict_resumes_mid_epoch(positives):
 
 class _FakeTrainer:
     fast_dev_run = False
+    world_size = 1
 
     class fit_loop:
         class epoch_loop:
@@ -102,3 +103,50 @@ def test_joint_datamodule_spans_every_domain(tiny_stores):
     assert pos.any(dim=1).all()
     cross = b["domain"][:, None] != b["domain"][None, :]
     assert neg[cross].all() and not pos[cross].any()
+
+
+def test_ddp_ranks_split_each_epoch_into_equal_disjoint_shares(positives):
+    """Each rank takes every world-th batch of the same plan, cut to one count, so DDP steps stay equal."""
+    full = PairBatchSampler(positives, 16, seed=5)
+    plan = list(full)
+    shares = []
+    for rank in (0, 1, 2):
+        s = PairBatchSampler(positives, 16, seed=5)
+        s.set_distributed(rank, 3)
+        shares.append(list(s))
+        assert len(s) == len(plan) // 3
+    assert [len(x) for x in shares] == [len(plan) // 3] * 3
+    assert shares[1] == plan[1 : 3 * (len(plan) // 3) : 3]
+    flat = [tuple(b) for x in shares for b in x]
+    assert len(set(flat)) == len(flat)  # no batch on two ranks
+    # Rank 0 writes the checkpoint; it holds the whole plan, so rank 1 resumes its own share from it.
+    s0, s1 = PairBatchSampler(positives, 16, seed=5), PairBatchSampler(positives, 16, seed=5)
+    s0.set_distributed(0, 3)
+    s1.set_distributed(1, 3)
+    s1.load_state_dict(s0.state_dict(position=1))
+    assert list(s1) == shares[1][1:]
+    assert [s1.global_index(k) for k in range(3)] == [1, 4, 7]
+    with pytest.raises(ValueError, match="outside a world"):
+        s1.set_distributed(3, 3)
+
+
+def test_batch_growth_is_decided_on_every_ranks_triplets(positives):
+    """Under DDP the ranks pool their counts, so all of them grow the batch, or none."""
+    import torch
+
+    class Strategy:
+        def reduce(self, t, reduce_op):
+            assert reduce_op == "sum"
+            return t + torch.tensor([100.0, 0.0], dtype=t.dtype)  # the other rank: 100 triplets, none active
+
+    class Trainer:
+        world_size, strategy, fast_dev_run = 2, Strategy(), True
+
+    class Module:
+        device = torch.device("cpu")
+
+    s = PairBatchSampler(positives, 16, seed=0)
+    cb = BatchExpansion(s)
+    cb.triplets, cb.nonzero = 100, 90  # this rank alone: 90% active, no growth
+    cb.on_train_epoch_end(Trainer(), Module())
+    assert s.batch_size == 22  # pooled: 45% active, so it grows ×1.4

@@ -175,6 +175,8 @@ class DomainDataModule(L.LightningDataModule):
         return int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)
 
     def train_dataloader(self):
+        if self.trainer is not None and self.trainer.world_size > 1:
+            self.sampler.set_distributed(self.trainer.global_rank, self.trainer.world_size)
         current = StatefulPairLoader(
             self.train_set,
             batch_sampler=self.sampler,

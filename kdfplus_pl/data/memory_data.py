@@ -90,8 +90,10 @@ class MemoryBatchSampler(Sampler[list[int]]):
         epoch = self.current.epoch
         for k in range(start, len(batches)):
             n = min(len(batches[k]) // 2, self.num_pairs)
-            # Seeded by (seed, epoch, batch position): the same memory batch after a resume.
-            pairs = np.random.default_rng([self.seed, epoch, k]).choice(self.num_pairs, size=n, replace=False)
+            # Seeded by (seed, epoch, batch position in the whole epoch): the same memory batch after a
+            # resume, and another one on each DDP rank.
+            g = self.current.global_index(k)
+            pairs = np.random.default_rng([self.seed, epoch, g]).choice(self.num_pairs, size=n, replace=False)
             yield np.stack([2 * pairs, 2 * pairs + 1], 1).reshape(-1).tolist()
 
 
@@ -109,7 +111,8 @@ class MemorySampleBatchSampler(MemoryBatchSampler):
         for k in range(start, len(batches)):
             n = min(len(batches[k]), self.num_clouds)
             # CCL: random.sample(memory ids, 2n), distinct within the batch; seeded as MemoryBatchSampler.
-            yield np.random.default_rng([self.seed, epoch, k]).choice(self.num_clouds, size=n, replace=False).tolist()
+            g = self.current.global_index(k)
+            yield np.random.default_rng([self.seed, epoch, g]).choice(self.num_clouds, size=n, replace=False).tolist()
 
 
 class MixedPairDataset(Dataset):

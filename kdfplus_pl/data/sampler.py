@@ -12,6 +12,11 @@ mid-epoch resume replays exactly the batches that were left.
 The batch size starts at 16 and grows ×1.4 (capped at 256) when fewer than 70%
 of an epoch's triplets were active: see :class:`kdfplus_pl.callbacks.BatchExpansion`.
 That trigger comes from the InCloud / MinkLoc3D code, not from the paper.
+
+Under DDP (:meth:`PairBatchSampler.set_distributed`) every rank plans the same epoch and takes every
+``world``-th batch from its rank on, cut to the same count on every rank (DDP needs equal steps):
+the batch size is per rank, so the global batch is ``world`` × it, mined within each rank's part.
+Lightning's own DistributedSampler cannot go into a batch sampler, so the protocol switches it off.
 """
 
 from __future__ import annotations
@@ -33,6 +38,23 @@ class PairBatchSampler(Sampler[list[int]]):
         self._cache: tuple[tuple[int, int], list[list[int]]] | None = None
         self._resume: dict[str, Any] | None = None
         self._active: tuple[int, list[list[int]], int] | None = None
+        self.rank, self.world_size = 0, 1
+
+    def set_distributed(self, rank: int, world_size: int) -> None:
+        """This process's share of every epoch: batches rank, rank + world, … (the same count on every rank)."""
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is outside a world of {world_size}")
+        self.rank, self.world_size = int(rank), int(world_size)
+
+    def global_index(self, k: int) -> int:
+        """The position in the whole epoch's plan of this rank's k-th batch (seeds per-batch draws apart)."""
+        return self.rank + k * self.world_size
+
+    def _share(self, batches: list[list[int]]) -> list[list[int]]:
+        if self.world_size == 1:
+            return batches
+        n = len(batches) // self.world_size
+        return batches[self.rank : n * self.world_size : self.world_size]
 
     def set_epoch(self, epoch: int) -> None:
         # Lightning calls this at every epoch start (it looks for set_epoch on the batch sampler).
@@ -67,8 +89,8 @@ class PairBatchSampler(Sampler[list[int]]):
     def _pending(self) -> tuple[list[list[int]], int]:
         r = self._resume
         if r is not None and r["epoch"] == self.epoch:
-            return r["batches"], r["position"]
-        return self.batches_for(self.epoch, self.batch_size), 0
+            return self._share(r["batches"]), r["position"]
+        return self._share(self.batches_for(self.epoch, self.batch_size)), 0
 
     def plan(self) -> tuple[list[list[int]], int]:
         """(batches, first position) of the epoch being iterated or about to be; read by the memory sampler."""
