@@ -55,8 +55,12 @@ def test_table_experiments_are_multiruns(compose_cfg, exp, key, n):
         assert (Path(config_dir()) / "method" / f"{method}.yaml").exists()
     if exp in ("table2", "fig5"):  # on the results preset
         assert cfg.trainer.max_epochs == 6 and cfg.backbone.name == "pointnetvlad_small"
-    else:  # Tables IV and V: the results schedule on MinkLoc3D, the paper's backbone for them
-        assert cfg.trainer.max_epochs == 6 and cfg.backbone.name == "minkloc3d" and cfg.method.name == "kdf_plus"
+    else:  # Tables IV and V: the results schedule on MinkLoc3D, the paper's backbone for them, at 0.08
+        # voxels (0.01 barely learns at 512 points: docs/backbones.md)
+        assert cfg.trainer.max_epochs == 6 and cfg.backbone.name == "minkloc3d_small" and cfg.method.name == "kdf_plus"
+        assert cfg.backbone.model.voxel_size == 0.08
+    if exp == "kdf_plus_omega":  # every ω row is kdf_plus seed 0: kept apart from Table II's runs
+        assert cfg.output.root == "outputs/omega"
 
 
 def test_parallel_launcher_composes():
