@@ -1,6 +1,6 @@
 # @package _global_
 # The README's main job: the 4-step protocol on the embedded synthetic benchmark, trimmed for a
-# 2-core laptop CPU (KDF+ about 11 minutes once the benchmark is generated). NOT the paper's
+# 2-core laptop CPU (KDF+ about 11 minutes, 12 with the benchmark's generation). NOT the paper's
 # sizes: a reduced PointNetVLAD (pointnetvlad_small), 512 points, 10 epochs, the batch capped at 64;
 # see docs/choices.md. The benchmark is calibrated on this preset (docs/benchmark.md).
 defaults:
