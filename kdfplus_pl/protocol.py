@@ -305,6 +305,7 @@ def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> 
     """
     t_start = time.perf_counter()
     validate_config(cfg)
+    check_buildable(cfg)  # before the run folder exists: a typo leaves nothing behind
     domains = domain_configs(cfg)
     run_dir = resolve_run_dir(cfg)
     check_writable(run_dir, checkpoint_bytes(0, False))  # a read-only or full disk fails here, not mid-run
@@ -329,7 +330,6 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
     if writer:
         atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
-    check_buildable(cfg)
     # All stores first: a bad folder or an empty domain fails before any training.
     stores = []
     for d in domains:
@@ -422,7 +422,7 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     if trainer.interrupted:
         raise KeyboardInterrupt("training interrupted; rerun the same command to resume")
     if trainer.world_size > 1:
-        sync_buffers(module, trainer)
+        sync_buffers(module)
     state.step_offset += int(trainer.global_step)
     state.nonfinite_steps += module.nonfinite_steps
     module.nonfinite_steps = 0
@@ -466,7 +466,7 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
         trainer.strategy.barrier("protocol step saved")  # no rank starts the next step before the file is there
 
 
-def sync_buffers(module: torch.nn.Module, trainer) -> None:
+def sync_buffers(module: torch.nn.Module) -> None:
     """Rank 0's buffers (BatchNorm statistics) on every rank after a domain's fit.
 
     DDP keeps the parameters equal but each rank's BatchNorm statistics move on its own batches after

@@ -78,4 +78,5 @@ def test_method_and_backbone_typos_fail_before_any_data_is_prepared(compose_cfg,
     with pytest.raises(ConfigError, match=match):
         run(compose_cfg(f"output.root={tmp_path / 'out'}", f"data.root={tmp_path / 'data'}", *override.split()))
     assert "preparing domain" not in capsys.readouterr().out
+    assert not (tmp_path / "out").exists()  # no run folder left behind
     assert not (tmp_path / "data").exists() or not any((tmp_path / "data").rglob("*.npy"))

@@ -7,6 +7,7 @@ Impossible combinations fail here, when the config is composed, not mid-training
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -70,8 +71,6 @@ def build_method(cfg: dict[str, Any]) -> Method:
     name = cfg.get("name") or "unnamed"
     where = f"method '{name}'"
     for key in sorted(set(cfg) - set(METHOD_KEYS)):
-        import difflib
-
         near = difflib.get_close_matches(key, METHOD_KEYS, n=1)
         raise ConfigError(f"{where}: method.{key} is not a method setting" + (f" (did you mean method.{near[0]}?)" if near
                           else "") + f". A method block takes {', '.join(METHOD_KEYS)} (docs/methods.md).")
