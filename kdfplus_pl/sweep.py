@@ -40,6 +40,7 @@ from typing import Any
 import yaml
 
 from kdfplus_pl.errors import ConfigError, KdfError
+from kdfplus_pl.utils import process_rank
 
 FINISHED = ("COMPLETE", "PRUNED", "FAIL")
 
@@ -151,12 +152,6 @@ def worker_id() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
 
 
-def rank() -> int:
-    from kdfplus_pl.utils import process_rank
-
-    return process_rank()
-
-
 class Heartbeat:
     """Touches a file every ``period`` seconds while a trial runs (what ``reap`` reads)."""
 
@@ -230,14 +225,14 @@ def worker(spec, storage, root: Path, overrides: list[str], n_trials: int, max_t
     study = open_study(spec, storage)
     wdir = root / "workers" / worker_id()
     record = wdir / "current_trial.json"
-    if rank() > 0:  # DDP ranks > 0: follow rank 0's trial, never talk to Optuna
+    if process_rank() > 0:  # DDP ranks > 0: follow rank 0's trial, never talk to Optuna
         for _ in range(600):
             if record.exists():
                 rec = json.loads(record.read_text())
                 run_trial(spec, rec["params"], rec["number"], overrides, root)
                 return 0
             time.sleep(1)
-        raise KdfError(f"rank {rank()}: no trial record appeared in {wdir} within 10 minutes.")
+        raise KdfError(f"rank {process_rank()}: no trial record appeared in {wdir} within 10 minutes.")
     ran = 0
     while max_trials is None or ran < max_trials:
         trial = None
