@@ -136,3 +136,62 @@ def test_unwritable_data_root_is_a_clear_error(compose_cfg, tmp_path):
     cfg = compose_cfg(f"data.root={blocker}/stores")
     with pytest.raises(DataError, match="data.root"):
         prepare_domain(domain_configs(cfg)[0], cfg.data)
+
+
+def test_a_second_preparation_waits_for_the_first_and_reuses_its_store(compose_cfg, tmp_path, capsys):
+    """Runs started together on an empty data folder (a multirun, a SLURM array) must not build one
+    store twice: the later one waits on the store's lock, then opens what the first one wrote."""
+    import threading
+    import time
+
+    from filelock import FileLock
+
+    from kdfplus_pl.config import domain_configs
+
+    cfg = compose_cfg(f"data.root={tmp_path}")
+    dom = domain_configs(cfg)[0]
+    first = prepare_domain(dom, cfg.data)  # the store's name, and a finished store to copy from
+    root = first.root
+    built = tmp_path / "built"
+    root.rename(built)
+    holder = FileLock(str(root.with_name(root.name + ".lock")))
+    holder.acquire()
+    result = {}
+    waiter = threading.Thread(target=lambda: result.update(store=prepare_domain(dom, cfg.data)))
+    waiter.start()
+    time.sleep(1.5)
+    assert waiter.is_alive(), "the second preparation did not wait for the lock"
+    assert not root.exists() and not root.with_name(root.name + ".partial").exists()  # it built nothing
+    built.rename(root)  # the "first process" finishes its store and lets go
+    stamp = (root / "manifest.json").stat().st_mtime_ns
+    holder.release()
+    waiter.join(timeout=60)
+    assert not waiter.is_alive()
+    assert result["store"].root == root
+    assert (root / "manifest.json").stat().st_mtime_ns == stamp  # reused, not rebuilt
+    assert "another process is preparing" in capsys.readouterr().out
+
+
+def _prepare_in_a_process(args):
+    dom, data = args
+    return str(prepare_domain(dom, data).root)
+
+
+def test_two_processes_preparing_one_store_at_once_both_succeed(compose_cfg, tmp_path):
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from omegaconf import OmegaConf
+
+    from kdfplus_pl.config import domain_configs
+
+    cfg = compose_cfg(f"data.root={tmp_path}")
+    def plain(c):
+        return OmegaConf.to_container(c, resolve=True) if OmegaConf.is_config(c) else c
+
+    job = (plain(domain_configs(cfg)[0]), plain(cfg.data))
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        roots = list(pool.map(_prepare_in_a_process, [job, job]))
+    assert roots[0] == roots[1]
+    assert DomainStore.open(roots[0]).clouds.shape[0] > 0
+    assert not list(tmp_path.glob("*.partial"))

@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
+from filelock import FileLock, Timeout
+
 from kdfplus_pl.data.preprocess import PreprocessConfig
 from kdfplus_pl.data.sources import make_source
 from kdfplus_pl.data.store import DomainStore, Thresholds, load_or_none
@@ -80,6 +82,30 @@ def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
         root_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DataError(f"cannot create the data folder {root_dir} ({exc}). Fix: set data.root to a writable folder.") from exc
+    # Several runs may start on one empty data folder at once (a multirun, a SLURM array): one builds
+    # the store, the others wait for it and then reuse it. Without the lock they wrote into the same
+    # .partial folder and the first to finish deleted it under the others.
+    lock = FileLock(str(root.with_name(root.name + ".lock")))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        msg = f"domain '{name}': another process is preparing {root}; waiting for it (lock {lock.lock_file})"
+        log.info(msg)
+        print(f"[kdfplus] {msg}", flush=True)
+        lock.acquire()
+    try:
+        store = load_or_none(root, fingerprint)
+        if store is not None:
+            log.info("domain '%s': reusing store %s, built by another process", name, root)
+            return store
+        store = _build(root, name, source, pre, thresholds, fingerprint)
+    finally:
+        lock.release()
+    check_counts(store, domain_cfg.get("expected_counts"))
+    return store
+
+
+def _build(root: Path, name: str, source, pre: PreprocessConfig, thresholds: Thresholds, fingerprint: str) -> DomainStore:
     t0 = time.perf_counter()
     work_dir = root.with_name(root.name + ".partial")  # finished chunks: a killed preparation resumes from them
     arrays = source.build(pre, work_dir=work_dir)
@@ -94,7 +120,6 @@ def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
     )
     shutil.rmtree(work_dir, ignore_errors=True)
     log.info("domain '%s': built store %s in %.1f s (%d clouds)", name, root, time.perf_counter() - t0, len(store.clouds))
-    check_counts(store, domain_cfg.get("expected_counts"))
     return store
 
 
