@@ -53,6 +53,7 @@ eval:
 
 checkpoint:
   every_n_train_steps: null                 # mid-epoch checkpoints (null: one per epoch)
+  keep_domain_checkpoints: false            # true: keep every finished domain's last.ckpt (tools/fusion_probe.py); false keeps only the latest
 
 output:
   root: outputs

@@ -340,7 +340,7 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
     # The initial weights come from the seed alone, whatever ran before in this process.
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = build_module(cfg)
-    check_writable(run_dir, checkpoint_bytes(sum(p.numel() for p in module.parameters()), module.method.needs_teacher))
+    check_writable(run_dir, checkpoint_bytes(sum(p.numel() for p in module.parameters()), module.method.needs_teacher, T))
     buffer = MemoryBuffer(module.method.num_pairs) if module.method.uses_memory else None
     state = _State(names=names, R=[[None] * T for _ in range(T)], R1pct=[[None] * T for _ in range(T)])
     completed, ckpt = _restore_point(run_dir)
@@ -462,8 +462,25 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     if trainer.is_global_zero:
         save_checked(state.checkpoint(module, buffer), run_dir / "protocol" / f"step_{t}.pt")
         atomic_write_text(run_dir / "progress.json", json.dumps({"completed": t, "domains": names}))
+        if t > 0 and not cfg.checkpoint.get("keep_domain_checkpoints", False):
+            prune_domain_checkpoints(run_dir / "domains" / f"{t - 1}_{names[t - 1]}")
     if trainer.world_size > 1:
         trainer.strategy.barrier("protocol step saved")  # no rank starts the next step before the file is there
+
+
+def prune_domain_checkpoints(ckpt_dir: Path) -> None:
+    """Delete a finished domain's Lightning checkpoints once the next step's protocol checkpoint exists.
+
+    Resuming never reads them again: the protocol resumes from ``step_<t>.pt``, and a damaged latest
+    step file falls back one step, which needs only the latest finished domain's ``last.ckpt``. A run
+    of full PointNetVLAD kept about 0.5 GB of them per domain (``last.ckpt`` and its ``.prev``, with
+    Adam's moments and the teacher); an Optuna sweep multiplies that by its trials.
+    ``checkpoint.keep_domain_checkpoints=true`` keeps them (tools/fusion_probe.py reads them).
+    """
+    for f in ckpt_dir.iterdir():
+        # Files set aside as damaged (``*.corrupt``) stay for the user to inspect.
+        if f.is_file() and f.name.endswith((".ckpt", ".ckpt.prev", ".sha256", ".tmp")):
+            f.unlink(missing_ok=True)
 
 
 def sync_buffers(module: torch.nn.Module) -> None:

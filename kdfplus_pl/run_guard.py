@@ -50,10 +50,13 @@ def check_writable(run_dir: Path, need_bytes: int) -> None:
         )
 
 
-def checkpoint_bytes(num_parameters: int, has_teacher: bool) -> int:
-    """Room a run needs: last.ckpt with Adam's two moments, its .prev and temp copy, protocol checkpoints."""
-    per_copy = num_parameters * 4 * (3 + int(has_teacher))
-    return 4 * per_copy + 32 * MB
+def checkpoint_bytes(num_parameters: int, has_teacher: bool, num_domains: int = 4) -> int:
+    """Room a run needs at its peak: the current domain's last.ckpt (weights, Adam's two moments, the
+    teacher), its .prev and temp copy, the previous domain's last.ckpt and .prev (kept until the next
+    step file is written; older ones are pruned), and one protocol checkpoint per domain."""
+    weights = num_parameters * 4 * (1 + int(has_teacher))
+    per_copy = weights + num_parameters * 4 * 2
+    return 5 * per_copy + num_domains * weights + 32 * MB
 
 
 class RunLock:

@@ -4,6 +4,7 @@ import csv
 import json
 
 import pytest
+import torch
 
 from kdfplus_pl.metrics import forgetting, mean_recall_at_1
 from kdfplus_pl.protocol import run
@@ -84,6 +85,32 @@ def test_resume_after_stop_gives_same_numbers(full_run, compose_cfg, tmp_path):
     # A rerun of a finished run trains nothing and reports the same numbers.
     again = run(compose_cfg(f"output.root={tmp_path}"))
     assert _results(again)["recall_at_1"] == _results(summary)["recall_at_1"]
+
+
+def test_finished_domains_checkpoints_are_pruned_and_the_room_estimate_covers_the_run(full_run):
+    from pathlib import Path
+
+    from kdfplus_pl.run_guard import checkpoint_bytes
+
+    summary, cfg = full_run
+    run_dir = Path(summary["run_dir"])
+    held = {d.name: sorted(f.name for f in d.glob("*.ckpt*")) for d in sorted((run_dir / "domains").iterdir())}
+    assert list(held) == ["0_oxford_like", "1_dcc_like", "2_riverside_like", "3_inhouse_like"]
+    assert held["0_oxford_like"] == held["1_dcc_like"] == held["2_riverside_like"] == []
+    assert "last.ckpt" in held["3_inhouse_like"]  # the latest: a damaged step_3.pt is redone from it
+    on_disk = sum(f.stat().st_size for f in run_dir.rglob("*") if f.is_file())
+    params = torch.load(run_dir / "protocol" / "step_3.pt", weights_only=True)
+    num = sum(v.numel() for v in params["module"].values())
+    assert on_disk <= checkpoint_bytes(num, False, 4)
+
+
+def test_keep_domain_checkpoints_keeps_every_finished_domain(compose_cfg, tiny_stores, tmp_path):
+    from pathlib import Path
+
+    summary = run(compose_cfg(f"output.root={tmp_path}", "protocol.stop_after=2", "eval.untrained=false",
+                              "checkpoint.keep_domain_checkpoints=true"))
+    for d in ("0_oxford_like", "1_dcc_like"):
+        assert (Path(summary["run_dir"]) / "domains" / d / "last.ckpt").exists()
 
 
 def test_fast_dev_run_smoke(compose_cfg, tiny_stores, tmp_path):

@@ -43,7 +43,9 @@ def probe(run_dir: Path, step: int, alphas: list[float], recompute_bn: bool = Fa
     found = sorted((run_dir / "domains").glob(f"{step}_*/last.ckpt"))
     if not found:
         raise ConfigError(f"{run_dir}/domains/{step}_*/last.ckpt not found: the probe needs the checkpoint "
-                          "Lightning writes at the end of that domain (run without fast_dev_run).")
+                          "Lightning writes at the end of that domain (run without fast_dev_run, and with "
+                          "checkpoint.keep_domain_checkpoints=true: by default a finished domain's checkpoint "
+                          "is deleted once the next step is saved).")
     try:
         state = load_checked(found[0])["state_dict"]  # the sha256 recorded when it was written, weights only
     except ValueError as err:
