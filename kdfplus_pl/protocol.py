@@ -473,7 +473,7 @@ def prune_domain_checkpoints(ckpt_dir: Path) -> None:
 
     Resuming never reads them again: the protocol resumes from ``step_<t>.pt``, and a damaged latest
     step file falls back one step, which needs only the latest finished domain's ``last.ckpt``. A run
-    of full PointNetVLAD kept about 0.5 GB of them per domain (``last.ckpt`` and its ``.prev``, with
+    of full PointNetVLAD with KDF+ kept about 0.6 GB of them per domain (``last.ckpt`` and its ``.prev``, with
     Adam's moments and the teacher); an Optuna sweep multiplies that by its trials.
     ``checkpoint.keep_domain_checkpoints=true`` keeps them (tools/fusion_probe.py reads them).
     """
