@@ -170,7 +170,15 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     results = []
     for f in args.files:
-        r = json.loads(Path(f).read_text())
+        try:
+            r = json.loads(Path(f).read_text())
+        except FileNotFoundError:
+            ap.error(f"{f} does not exist. A run writes results.json when it ends (or stops at "
+                     "protocol.stop_after); pass only finished runs' files.")
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            ap.error(f"{f} is not a results.json ({exc}). Rerun that run's command to rewrite it.")
+        if not isinstance(r, dict) or "recall_at_1" not in r:
+            ap.error(f"{f} holds no recall_at_1: it is not a kdfplus-train results.json.")
         results.append(trim(r) if "config" in r else r)
         if args.tag:
             results[-1]["method"] = f"{results[-1]['method']}{args.tag}"

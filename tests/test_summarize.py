@@ -84,3 +84,19 @@ def test_two_runs_of_one_seed_are_refused_or_the_newest_kept(tmp_path, capsys):
     captured = capsys.readouterr()
     assert "| finetune | pnv | 1 | 73.00 |" in captured.out
     assert "dropping" in captured.err and "run0" in captured.err
+
+
+def test_missing_or_foreign_files_are_named(tmp_path, capsys):
+    import pytest
+
+    good = tmp_path / "results.json"
+    good.write_text(json.dumps(_result("kdf", 0, 45.0, 4.0)))
+    (tmp_path / "broken.json").write_text('{"recall_at_1": [[')
+    (tmp_path / "other.json").write_text('{"accuracy": 1}')
+    for bad, says in [("missing/results.json", "does not exist"), ("broken.json", "is not a results.json"),
+                      ("other.json", "holds no recall_at_1")]:
+        with pytest.raises(SystemExit) as exit_info:
+            main([str(good), str(tmp_path / bad)])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert bad in err and says in err
