@@ -462,8 +462,9 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     if trainer.is_global_zero:
         save_checked(state.checkpoint(module, buffer), run_dir / "protocol" / f"step_{t}.pt")
         atomic_write_text(run_dir / "progress.json", json.dumps({"completed": t, "domains": names}))
-        if t > 0 and not cfg.checkpoint.get("keep_domain_checkpoints", False):
-            prune_domain_checkpoints(run_dir / "domains" / f"{t - 1}_{names[t - 1]}")
+        if not cfg.checkpoint.get("keep_domain_checkpoints", False):
+            for k in range(t):  # every earlier domain: a kill right after a step file leaves one behind
+                prune_domain_checkpoints(run_dir / "domains" / f"{k}_{names[k]}")
     if trainer.world_size > 1:
         trainer.strategy.barrier("protocol step saved")  # no rank starts the next step before the file is there
 
@@ -477,7 +478,7 @@ def prune_domain_checkpoints(ckpt_dir: Path) -> None:
     Adam's moments and the teacher); an Optuna sweep multiplies that by its trials.
     ``checkpoint.keep_domain_checkpoints=true`` keeps them (tools/fusion_probe.py reads them).
     """
-    for f in ckpt_dir.iterdir():
+    for f in (ckpt_dir.iterdir() if ckpt_dir.is_dir() else ()):
         # Files set aside as damaged (``*.corrupt``) stay for the user to inspect.
         if f.is_file() and f.name.endswith((".ckpt", ".ckpt.prev", ".sha256", ".tmp")):
             f.unlink(missing_ok=True)
