@@ -271,11 +271,16 @@ def test_fusion_probe_reproduces_the_protocols_fused_model(compose_cfg, tiny_sto
     spec = importlib.util.spec_from_file_location("fusion_probe", Path(__file__).parents[1] / "tools" / "fusion_probe.py")
     fusion_probe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(fusion_probe)
-    summary = run(compose_cfg(f"output.root={tmp_path}", "method=kdf", *TINY_MEM, "protocol.stop_after=2", "eval.untrained=false"))
+    summary = run(compose_cfg(f"output.root={tmp_path}", "method=kdf", *TINY_MEM, "protocol.stop_after=2", "eval.untrained=false",
+                              "checkpoint.keep_domain_checkpoints=true"))
     run_dir = Path(summary["run_dir"])
     recorded = json.loads((run_dir / "results.json").read_text())["recall_at_1"][1][:2]
     rows = fusion_probe.probe(run_dir, 1, [0.5, 0.0])
     assert rows[0]["recall"] == pytest.approx(recorded, abs=1e-9)
     assert rows[0]["bn"] == "fused" and rows[1]["alpha"] == 0.0 and len(rows[1]["recall"]) == 2
     with pytest.raises(ConfigError, match="holds no teacher"):
+        fusion_probe.probe(run_dir, 0, [0.5])
+    for f in run_dir.glob("domains/0_*/last.ckpt*"):  # what a run without the keep flag leaves
+        f.unlink()
+    with pytest.raises(ConfigError, match="checkpoint.keep_domain_checkpoints=true"):
         fusion_probe.probe(run_dir, 0, [0.5])

@@ -231,7 +231,8 @@ def test_preparation_resumes_after_a_kill_and_matches_an_uninterrupted_run(compo
         _prepare(d, tmp_path / "run")
     partial = list((tmp_path / "run").glob("*.partial"))
     assert len(partial) == 1 and len(list(partial[0].glob("chunk-*.npy"))) == 2
-    assert not [p for p in (tmp_path / "run").iterdir() if not p.name.endswith(".partial")]  # no store yet
+    assert not [p for p in (tmp_path / "run").iterdir()
+                if not p.name.endswith(".partial") and p.name != ".locks"]  # no store yet
     calls["n"] = -100  # no more deaths
     store = _prepare(d, tmp_path / "run")
     assert calls["n"] == -100 + (4 - 2)  # 200 scans = 4 chunks, 2 resumed
@@ -276,8 +277,8 @@ def test_single_session_without_revisits_is_a_clear_error(compose_cfg, tmp_path)
     d = _domain(compose_cfg, "kitti", root=str(tmp_path), train_sequences=["00"], test_sequences=["00"])
     with pytest.raises(DataError, match="no query has a true match"):
         _prepare(d, tmp_path / "s")
-    assert load_or_none(tmp_path / "s", "x") is None and not [p for p in (tmp_path / "s").iterdir()
-                                                              if p.is_dir() and not p.name.endswith(".partial")]
+    assert load_or_none(tmp_path / "s", "x") is None and not [
+        p for p in (tmp_path / "s").iterdir() if p.is_dir() and not p.name.endswith(".partial") and p.name != ".locks"]
 
 
 # ------------------------------------------------------------------ legacy pickles

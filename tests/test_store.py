@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -154,7 +155,7 @@ def test_a_second_preparation_waits_for_the_first_and_reuses_its_store(compose_c
     root = first.root
     built = tmp_path / "built"
     root.rename(built)
-    holder = FileLock(str(root.with_name(root.name + ".lock")))
+    holder = FileLock(str(tmp_path / ".locks" / f"{root.name}.lock"))
     holder.acquire()
     result = {}
     waiter = threading.Thread(target=lambda: result.update(store=prepare_domain(dom, cfg.data)))
@@ -195,3 +196,4 @@ def test_two_processes_preparing_one_store_at_once_both_succeed(compose_cfg, tmp
     assert roots[0] == roots[1]
     assert DomainStore.open(roots[0]).clouds.shape[0] > 0
     assert not list(tmp_path.glob("*.partial"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".locks", Path(roots[0]).name]  # only the store

@@ -85,7 +85,11 @@ def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
     # Several runs may start on one empty data folder at once (a multirun, a SLURM array): one builds
     # the store, the others wait for it and then reuse it. Without the lock they wrote into the same
     # .partial folder and the first to finish deleted it under the others.
-    lock = FileLock(str(root.with_name(root.name + ".lock")))
+    # The lock files live in a hidden sub-folder, so the data folder holds only stores (and a killed
+    # preparation's .partial); they are never deleted, since deleting a lock file races its waiters.
+    lock_dir = root_dir / ".locks"
+    lock_dir.mkdir(exist_ok=True)
+    lock = FileLock(str(lock_dir / f"{root.name}.lock"))
     try:
         lock.acquire(timeout=0)
     except Timeout:
