@@ -187,6 +187,7 @@ def test_two_processes_preparing_one_store_at_once_both_succeed(compose_cfg, tmp
     from kdfplus_pl.config import domain_configs
 
     cfg = compose_cfg(f"data.root={tmp_path}")
+
     def plain(c):
         return OmegaConf.to_container(c, resolve=True) if OmegaConf.is_config(c) else c
 
