@@ -182,16 +182,10 @@ def test_two_processes_preparing_one_store_at_once_both_succeed(compose_cfg, tmp
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from omegaconf import OmegaConf
-
     from kdfplus_pl.config import domain_configs
 
     cfg = compose_cfg(f"data.root={tmp_path}")
-
-    def plain(c):
-        return OmegaConf.to_container(c, resolve=True) if OmegaConf.is_config(c) else c
-
-    job = (plain(domain_configs(cfg)[0]), plain(cfg.data))
+    job = (domain_configs(cfg)[0], cfg.data)  # prepare_domain resolves configs itself
     with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
         roots = list(pool.map(_prepare_in_a_process, [job, job]))
     assert roots[0] == roots[1]
