@@ -103,8 +103,9 @@ def resume_checkpoint(ckpt_dir: Path) -> Path | None:
         why = check_checkpoint(p)
         if why is None:
             if rejected:
-                msg = (f"checkpoint {rejected[-1][0]} is damaged: {rejected[-1][1]}; it was moved to "
-                       f"{rejected[-1][0].name}.corrupt and the run resumes from {p} instead")
+                damaged = "; ".join(f"checkpoint {r} is damaged: {w}; it was moved to {r.name}.corrupt"
+                                    for r, w in rejected)
+                msg = f"{damaged}; the run resumes from {p} instead"
                 log.warning(msg)
                 print(f"[kdfplus] warning: {msg}", flush=True)
             return p

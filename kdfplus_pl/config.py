@@ -58,6 +58,9 @@ def validate_config(cfg: DictConfig) -> None:
                f"takes no continual-learning method: use method=finetune (got method={cfg.method.name}).")
         _check(stop is None, "protocol.stop_after does not apply to protocol.mode=joint (one training stage).")
     _check(cfg.eval.batch_size >= 1, f"eval.batch_size={cfg.eval.batch_size} must be >= 1.")
+    every = cfg.get("log_every_n_steps")
+    _check(isinstance(every, int) and every >= 1, f"log_every_n_steps={every!r} must be an integer >= 1 (the "
+           "training steps between two logged rows; 10 by default).")
     points = cfg.data.preprocess.num_points
     _check(isinstance(points, int) and points >= 16, f"data.preprocess.num_points={points!r}: a backbone needs at "
            "least 16 points a cloud (BatchNorm over points, NetVLAD clusters, voxels); the paper uses 4096.")

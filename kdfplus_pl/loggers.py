@@ -2,8 +2,10 @@
 
 Lightning's CSVLogger deletes an existing ``metrics.csv`` when it starts, so a
 resumed protocol would lose the curves of the domains it skips. The logger
-here appends instead, keeping the rows up to the step the run resumes from
-(later rows belong to work that is being redone).
+here appends instead, keeping the rows of the work the run resumes from: every
+row up to the last finished domain's step, and the interrupted domain's rows
+before the training step its checkpoint holds. Later rows belong to work that
+is being redone.
 """
 
 from __future__ import annotations
@@ -16,10 +18,25 @@ from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
 
 
+def _number(row: dict, key: str) -> int | None:
+    value = row.get(key)
+    return None if value in (None, "") else int(float(value))
+
+
 class _AppendingWriter(ExperimentWriter):
-    def __init__(self, log_dir: str, keep_until_step: int | None):
+    def __init__(self, log_dir: str, keep_until_step: int | None, resumed_domain: int | None = None,
+                 resumed_before_step: int = 0):
         self._keep_until_step = keep_until_step
+        self._resumed_domain, self._resumed_before_step = resumed_domain, resumed_before_step
         super().__init__(log_dir=log_dir)
+
+    def _keep(self, row: dict) -> bool:
+        step = _number(row, "step")
+        if step is None:
+            return False
+        if self._resumed_domain is not None and _number(row, "domain") == self._resumed_domain:
+            return step < self._resumed_before_step  # the interrupted domain: up to its checkpoint
+        return self._keep_until_step is not None and step <= self._keep_until_step
 
     def _check_log_dir_exists(self) -> None:
         path = self.metrics_file_path
@@ -28,8 +45,7 @@ class _AppendingWriter(ExperimentWriter):
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
             header = list(reader.fieldnames or [])
-            rows = [r for r in reader if self._keep_until_step is not None and r.get("step") not in (None, "")
-                    and int(float(r["step"])) <= self._keep_until_step]
+            rows = [r for r in reader if self._keep(r)]
         if not rows:
             os.remove(path)
             return
@@ -43,15 +59,16 @@ class _AppendingWriter(ExperimentWriter):
 class ResumableCSVLogger(CSVLogger):
     """A CSVLogger whose file continues across protocol resumes (see the module docstring)."""
 
-    def __init__(self, *args, keep_until_step: int | None = None, **kwargs):
+    def __init__(self, *args, keep_until_step: int | None = None, resumed_domain: int | None = None,
+                 resumed_before_step: int = 0, **kwargs):
         super().__init__(*args, **kwargs)
-        self._keep_until_step = keep_until_step
+        self._keep = (keep_until_step, resumed_domain, resumed_before_step)
 
     @property
     def experiment(self) -> ExperimentWriter:
         if self._experiment is None:
             os.makedirs(self.root_dir, exist_ok=True)
-            self._experiment = _AppendingWriter(self.log_dir, self._keep_until_step)
+            self._experiment = _AppendingWriter(self.log_dir, *self._keep)
         return self._experiment
 
 

@@ -288,6 +288,10 @@ class ContinualLPRModule(L.LightningModule):
             "nonfinite_steps": self.nonfinite_steps,
             "nonfinite_streak": self.nonfinite_streak,
         }
+        # The rows logged so far go to disk with the checkpoint, so a resume from it loses none of them
+        # (the CSV logger would otherwise hold them in memory until its next flush).
+        for logger in self.protocol_loggers:
+            logger.save()
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         state = checkpoint.get("kdfplus", {})

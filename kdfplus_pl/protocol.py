@@ -169,13 +169,13 @@ def build_module(cfg: DictConfig) -> ContinualLPRModule:
     )
 
 
-def _make_loggers(cfg: DictConfig, run_dir: Path, resume_step: int | None) -> list:
+def _make_loggers(cfg: DictConfig, run_dir: Path, resume: dict[str, Any]) -> list:
     """One logger object per configured backend, shared by every domain's training."""
     loggers = []
     for name, spec in (cfg.get("logger") or {}).items():
         if spec is None:
             continue
-        extra = {"keep_until_step": resume_step} if "ResumableCSVLogger" in str(spec.get("_target_", "")) else {}
+        extra = resume if "ResumableCSVLogger" in str(spec.get("_target_", "")) else {}
         loggers.append(instantiate(spec, save_dir=str(run_dir), **extra))
     return loggers
 
@@ -352,7 +352,7 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
         state.untrained = [float(evaluate_domain(module, st, cfg.eval.batch_size, progress_bar)["recall_at_1"]) for st in stores]
         print("[kdfplus] untrained R@1: " + ", ".join(f"{n}={u:.1f}" for n, u in zip(names, state.untrained)), flush=True)
 
-    loggers = _make_loggers(cfg, run_dir, resume_step=state.step_offset if completed >= 0 else None) if writer else []
+    loggers = _make_loggers(cfg, run_dir, _log_resume_point(state, run_dir, completed)) if writer else []
     module.protocol_loggers = loggers
     log_config(loggers, OmegaConf.to_container(cfg, resolve=True))
     joint = is_joint(cfg)
@@ -370,6 +370,18 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
         raise
     finish_loggers(loggers, "success")
     return summary
+
+
+def _log_resume_point(state: _State, run_dir: Path, completed: int) -> dict[str, Any]:
+    """Which logged rows a resumed run keeps: those of the finished steps, and those of the interrupted
+    domain before the training step its checkpoint holds (training goes on from there, not redoing them)."""
+    t = state.done + 1
+    path = resume_checkpoint(run_dir / "domains" / f"{t}_{state.names[t]}") if t < len(state.names) else None
+    steps = 0
+    if path is not None:
+        steps = int(torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("global_step", 0))
+    return {"keep_until_step": state.step_offset if completed >= 0 else None, "resumed_domain": t,
+            "resumed_before_step": state.step_offset + steps}
 
 
 def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, progress_bar: bool) -> None:

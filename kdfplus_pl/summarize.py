@@ -22,6 +22,8 @@ from typing import Any
 
 KEEP = ("domains", "recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "method", "backbone",
         "seed", "untrained_recall_at_1", "wall_time_s", "peak_rss_mb")
+# What the tables and figures read from every run; a file without them is refused by name.
+REQUIRED = ("domains", "recall_at_1", "method", "backbone", "seed")  # mR@1 and F may be null (one step)
 
 
 def trim(result: dict[str, Any]) -> dict[str, Any]:
@@ -177,9 +179,16 @@ def main(argv: list[str] | None = None) -> None:
                      "protocol.stop_after); pass only finished runs' files.")
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             ap.error(f"{f} is not a results.json ({exc}). Rerun that run's command to rewrite it.")
+        except OSError as exc:  # a folder, an unreadable file
+            ap.error(f"{f} cannot be read ({exc.strerror}). Pass the run's results.json, e.g. {f}/results.json.")
         if not isinstance(r, dict) or "recall_at_1" not in r:
             ap.error(f"{f} holds no recall_at_1: it is not a kdfplus-train results.json.")
-        results.append(trim(r) if "config" in r else r)
+        r = trim(r) if "config" in r else r
+        missing = [k for k in REQUIRED if r.get(k) is None]
+        if missing:
+            ap.error(f"{f} lacks {', '.join(missing)}: it is not a whole kdfplus-train results.json. "
+                     "Rerun that run's command to rewrite it.")
+        results.append(r)
         if args.tag:
             results[-1]["method"] = f"{results[-1]['method']}{args.tag}"
     results = one_run_per_seed(results, args.files, args.keep_newest)

@@ -21,6 +21,7 @@ from kdfplus_pl.protocol import run
     ("checkpoint.every_n_train_steps=0", r"checkpoint.every_n_train_steps=0 must be null .* or an integer >= 1"),
     ("data.preprocess.num_points=0", r"data.preprocess.num_points=0: a backbone needs at least 16 points"),
     ("protocol.mode=joint method=kdf_plus", r"protocol.mode=joint .* use method=finetune"),
+    ("log_every_n_steps=0", r"log_every_n_steps=0 must be an integer >= 1"),
 ])
 def test_bad_settings_fail_before_training(compose_cfg, tiny_stores, tmp_path, override, match):
     with pytest.raises(ConfigError, match=match):
@@ -48,6 +49,17 @@ def test_empty_evaluation_set_is_named(tmp_path):
 def test_query_set_without_true_matches_is_named(tmp_path):
     with pytest.raises(DataError, match=r"no query has a true match"):
         _toy(tmp_path, evaluation={"kind": "single_session", "exclusion_s": 1e6})
+
+
+def test_runs_that_never_meet_are_named(tmp_path):
+    """Multi-session: two runs 1 km apart give no cross-run match, so Recall@1 would be NaN."""
+    pos = np.stack([np.arange(40) % 20 * 4.0 + np.repeat([0.0, 1000.0], 20), np.zeros(40)], 1)
+    with pytest.raises(DataError, match=r"evaluation set 'all': no query has a true match \(a cloud of another run "
+                                        r"within 10 m\).*NaN"):
+        _toy(tmp_path, positions=pos)
+    near = pos.copy()
+    near[20, 0] = 0.0  # one cloud of run 1 revisits run 0's start: the set can be scored
+    assert _toy(tmp_path, positions=near).multi_session_truth_count(0) == 4  # 0, 4 and 8 m of run 0, and the revisit
 
 
 def test_domain_without_training_clouds_is_named(tmp_path):

@@ -7,6 +7,7 @@ a memory buffer bit-identical to an uninterrupted run's (CPU, ``num_workers=0``)
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import subprocess
@@ -21,7 +22,7 @@ from conftest import TINY
 
 RUN = [*TINY, "method=kdf_plus", "method.memory.num_pairs=16", "trainer.max_epochs=2", "trainer.limit_train_batches=4",
        "protocol.stop_after=2", "eval.untrained=false", "logger=csv", "checkpoint.every_n_train_steps=2",
-       "data.num_workers=0"]
+       "data.num_workers=0", "log_every_n_steps=1"]
 
 
 def _cmd(data_root, run_dir) -> list[str]:
@@ -38,6 +39,12 @@ def _env(**extra) -> dict:
 def _memory(run_dir: Path):
     ckpt = torch.load(run_dir / "protocol" / "step_1.pt", map_location="cpu", weights_only=True)
     return ckpt["memory"]
+
+
+def _logged_training(run_dir: Path) -> list[tuple]:
+    """(domain, step, L_PR) of every logged training row: a resume must neither lose nor repeat one."""
+    with open(run_dir / "logs" / "metrics.csv", newline="") as f:
+        return [(r["domain"], r["step"], r["loss/pr"]) for r in csv.DictReader(f) if r.get("loss/pr")]
 
 
 def _same(a, b) -> bool:
@@ -57,7 +64,7 @@ def reference(tiny_stores, data_root, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("ref") / "run"
     out = subprocess.run(_cmd(data_root, run_dir), env=_env(), capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
-    return json.loads((run_dir / "results.json").read_text()), _memory(run_dir)
+    return json.loads((run_dir / "results.json").read_text()), _memory(run_dir), _logged_training(run_dir)
 
 
 @pytest.mark.parametrize("fault", ["train_step:5", "evaluate:2", "memory_update:1", "checkpoint_write:4"])
@@ -70,9 +77,12 @@ def test_sigkill_then_rerun_ends_bit_identical(reference, data_root, tmp_path, f
     second = subprocess.run(_cmd(data_root, run_dir), env=_env(), capture_output=True, text=True, timeout=600)
     assert second.returncode == 0, second.stderr[-3000:]
     res = json.loads((run_dir / "results.json").read_text())
-    ref, ref_memory = reference
+    ref, ref_memory, ref_logged = reference
     assert res["recall_at_1"] == ref["recall_at_1"] and res["recall_at_1pct"] == ref["recall_at_1pct"]
     assert _same(_memory(run_dir), ref_memory)
+    # The log file reads as an uninterrupted run's: the rows before the kill's checkpoint are kept
+    # (train_step:5 kills domain 0 after its step-4 checkpoint), the redone ones appear once.
+    assert len(ref_logged) == 16 and _logged_training(run_dir) == ref_logged
 
 
 def test_sigkill_during_preparation_resumes_the_store(tiny_stores, compose_cfg, tmp_path):
@@ -89,9 +99,9 @@ def test_sigkill_during_preparation_resumes_the_store(tiny_stores, compose_cfg, 
     second = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
     assert second.returncode == 0, second.stderr[-2000:]
     names = [d["name"] for d in domain_configs(compose_cfg())]
+    assert [s.name for s in tiny_stores] == names  # every domain of the protocol, in its order
     for store in tiny_stores:
         (again,) = fresh.glob(f"{store.root.name}")
-        assert names.index(store.name) >= 0
         assert np.array_equal(np.load(again / "clouds.npy"), np.asarray(store.clouds))
     assert not list(fresh.glob("*.partial"))
 
@@ -111,5 +121,7 @@ def test_killed_then_checkpoint_corrupted_resumes_from_the_previous_one(referenc
     assert "last.ckpt is damaged: its sha256 does not match" in second.stdout
     assert last.with_name("last.ckpt.corrupt").exists()
     res = json.loads((run_dir / "results.json").read_text())
-    ref, ref_memory = reference
+    ref, ref_memory, ref_logged = reference
     assert res["recall_at_1"] == ref["recall_at_1"] and _same(_memory(run_dir), ref_memory)
+    # The rows after the older checkpoint, written with the damaged one, are redone and appear once.
+    assert _logged_training(run_dir) == ref_logged

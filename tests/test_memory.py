@@ -46,7 +46,9 @@ def test_equal_domain_sequence_and_random_removal_within_domain():
 
 def test_max_replacement_evicts_the_most_represented_domain():
     _, history = _fill(MaxReplacement(), domains=3)
-    assert [sorted(h.values(), reverse=True) for h in history] == [[256], [128, 128], [86, 85, 85]]
+    # 85 new pairs evict one each from the most represented domain, the earliest on ties: 43 from
+    # domain 0, 42 from domain 1.
+    assert [dict(h) for h in history] == [{0: 256}, {0: 128, 1: 128}, {0: 85, 1: 86, 2: 85}]
 
 
 def test_buffer_state_round_trip():

@@ -115,6 +115,10 @@ def test_loss_head_target_detached_input_not():
         ({"replay": "sometimes"}, "replay='sometimes' is unknown"),
         ({"loss_head": {"hidden": 128, "detach_inptu": True}}, "unknown keys \\['detach_inptu'\\]"),
         ({"rehersal": {"enabled": True}}, r"method.rehersal is not a method setting \(did you mean method.rehearsal\?\)"),
+        ({"memory": 256}, r"method.memory=256 is neither a block nor a str"),
+        ({"distill": 1.0}, r"method.distill=1.0 is neither a block nor a str"),
+        ({"rehearsal": "yes"}, r"method.rehearsal='yes' is neither a block nor a bool"),
+        ({"loss_head": True}, r"method.loss_head=True must be a block"),
     ],
 )
 def test_impossible_compositions_fail_at_composition(compose_cfg, override, match):
@@ -124,6 +128,22 @@ def test_impossible_compositions_fail_at_composition(compose_cfg, override, matc
     cfg.update(override)
     with pytest.raises(ConfigError, match=match):
         build_method(cfg)
+
+
+def test_scalar_shorthands_mean_the_block_they_name(compose_cfg):
+    """DESIGN.md's ablation spelling, ``method.memory=max_replacement``, is the long form's policy."""
+    from omegaconf import OmegaConf
+
+    from kdfplus_pl.memory.policies import EqualDomain, MaxReplacement
+
+    short = build_method(OmegaConf.to_container(compose_cfg("method=kdf_plus", "method.memory=max_replacement").method))
+    assert isinstance(short.memory_policy, MaxReplacement) and short.num_pairs == 256
+    assert isinstance(build_method(OmegaConf.to_container(compose_cfg("method=kdf_plus").method)).memory_policy,
+                      EqualDomain)
+    off = build_method(OmegaConf.to_container(compose_cfg("method=kdf_plus", "method.rehearsal=false").method))
+    assert "rehearsal" not in [p.part_name for p in off.parts]
+    on = build_method(OmegaConf.to_container(compose_cfg("method=kdf", "method.rehearsal=true").method))
+    assert [p.weight for p in on.parts if p.part_name == "rehearsal"] == [0.08]  # the paper's ω by default
 
 
 def test_memory_smaller_than_domains_and_domain_smaller_than_share(compose_cfg, tmp_path):

@@ -118,6 +118,19 @@ def test_damaged_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
     assert "no usable checkpoint" in capsys.readouterr().out
 
 
+def test_every_damaged_checkpoint_set_aside_is_named(tmp_path, capsys):
+    io = AtomicCheckpointIO()
+    io.save_checkpoint({"step": torch.tensor(1)}, tmp_path / "hpc_ckpt_1.ckpt")
+    for _ in range(2):
+        io.save_checkpoint({"step": torch.tensor(2)}, tmp_path / "last.ckpt")  # a last.ckpt.prev as well
+    for name in ("last.ckpt", "last.ckpt.prev"):
+        (tmp_path / name).write_bytes(b"PK\x03\x04 truncated")
+    assert resume_checkpoint(tmp_path) == tmp_path / "hpc_ckpt_1.ckpt"
+    out = capsys.readouterr().out
+    assert "last.ckpt is damaged" in out and "last.ckpt.prev is damaged" in out and "resumes from" in out
+    assert (tmp_path / "last.ckpt.corrupt").exists() and (tmp_path / "last.ckpt.prev.corrupt").exists()
+
+
 @pytest.mark.parametrize("override,key", [("method.name=../../etc", "method.name"),
                                           ("protocol.domains.oxford_like.name=a/b", "name='a/b'")])
 def test_names_that_would_escape_their_folders_are_refused(compose_cfg, tmp_path, override, key):

@@ -93,8 +93,13 @@ def test_missing_or_foreign_files_are_named(tmp_path, capsys):
     good.write_text(json.dumps(_result("kdf", 0, 45.0, 4.0)))
     (tmp_path / "broken.json").write_text('{"recall_at_1": [[')
     (tmp_path / "other.json").write_text('{"accuracy": 1}')
+    partial = _result("kdf", 1, 45.0, 4.0)
+    del partial["method"]
+    (tmp_path / "partial.json").write_text(json.dumps(partial))
+    (tmp_path / "run_folder").mkdir()
     for bad, says in [("missing/results.json", "does not exist"), ("broken.json", "is not a results.json"),
-                      ("other.json", "holds no recall_at_1")]:
+                      ("other.json", "holds no recall_at_1"), ("partial.json", "lacks method"),
+                      ("run_folder", "cannot be read")]:
         with pytest.raises(SystemExit) as exit_info:
             main([str(good), str(tmp_path / bad)])
         assert exit_info.value.code == 2

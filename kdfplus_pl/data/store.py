@@ -316,6 +316,12 @@ class DomainStore:
                         f"{label}: multi-session evaluation needs at least two runs and some queries (cross-run "
                         "retrieval). Fix: check the test regions and the run folders."
                     )
+                if self.multi_session_truth_count(g) == 0:
+                    raise DataError(
+                        f"{label}: no query has a true match (a cloud of another run within {self.thresholds.test} m), "
+                        "so Recall@1 is undefined and the domain's score would be NaN. Fix: check that the runs "
+                        "cover the same places and that the poses share one frame (units: metres)."
+                    )
             elif self.eval_truth_count(g) == 0:
                 raise DataError(
                     f"{label}: no query has a true match (a frame within {self.thresholds.test} m that is more than "
@@ -334,6 +340,17 @@ class DomainStore:
         size = np.searchsorted(t, t - float(self.evaluation["exclusion_s"]), side="left")
         hits = cKDTree(pos).query_ball_point(pos, r=self.thresholds.test)
         return int(sum(1 for q, h in enumerate(hits) if size[q] > 0 and min(h) < size[q]))
+
+    def multi_session_truth_count(self, group: int) -> int:
+        """Multi-session: how many queries of evaluation set ``group`` have a true match in another run."""
+        from scipy.spatial import cKDTree
+
+        members = self.eval_group == group
+        rows = self.eval_idx[members]
+        pos = np.asarray(self.positions[rows], dtype=np.float64)  # UTM values need float64 (metrics.py)
+        runs, queries = self.runs[rows], np.flatnonzero(self.eval_query[members])
+        hits = cKDTree(pos).query_ball_point(pos[queries], r=self.thresholds.test)
+        return int(sum(1 for q, h in zip(queries, hits) if np.any(runs[h] != runs[q])))
 
     # ------------------------------------------------------------ eval truth
     def eval_arrays(self) -> dict[str, np.ndarray]:

@@ -66,6 +66,25 @@ def _part(name: str, kwargs: dict[str, Any], where: str) -> MethodPart:
     return build_registered(PARTS, name, kwargs, where)
 
 
+# A scalar where a block belongs is read as that block's main key, so ``method.memory=max_replacement``
+# (docs/methods.md, the Table V ablations) and ``method.rehearsal=true`` mean what they say.
+SHORTHANDS = {"distill": ("name", str), "memory": ("policy", str), "rehearsal": ("enabled", bool),
+              "fusion": ("enabled", bool)}
+
+
+def _block(cfg: dict[str, Any], key: str, where: str) -> dict[str, Any]:
+    value = cfg.get(key)
+    if value is None:
+        return {}
+    if hasattr(value, "items"):
+        return dict(value)
+    main, kind = SHORTHANDS[key]
+    if isinstance(value, kind):
+        return {main: value}
+    raise ConfigError(f"{where}: method.{key}={value!r} is neither a block nor a {kind.__name__}. Write "
+                      f"method.{key}.{main}=… (or method.{key}=<{kind.__name__}>), docs/methods.md.")
+
+
 def build_method(cfg: dict[str, Any]) -> Method:
     cfg = dict(cfg or {})
     name = cfg.get("name") or "unnamed"
@@ -75,21 +94,21 @@ def build_method(cfg: dict[str, Any]) -> Method:
         raise ConfigError(f"{where}: method.{key} is not a method setting" + (f" (did you mean method.{near[0]}?)" if near
                           else "") + f". A method block takes {', '.join(METHOD_KEYS)} (docs/methods.md).")
     parts: list[MethodPart] = []
-    distill = dict(cfg.get("distill") or {})
+    distill = _block(cfg, "distill", where)
     dname = distill.pop("name", None)
     if dname not in (None, "none"):
         parts.append(_part(dname, distill, f"{where}.distill"))
-    reh = dict(cfg.get("rehearsal") or {})
+    reh = _block(cfg, "rehearsal", where)
     if reh.pop("enabled", False):
         parts.append(_part("rehearsal", reh, f"{where}.rehearsal"))
-    fus = dict(cfg.get("fusion") or {})
+    fus = _block(cfg, "fusion", where)
     if fus.pop("enabled", False):
         parts.append(_part("fusion", fus, f"{where}.fusion"))
 
     replay = cfg.get("replay") or "none"
     if replay not in REPLAY_MODES:
         raise ConfigError(f"{where}: replay={replay!r} is unknown. Choose one of {list(REPLAY_MODES)}.")
-    mem = cfg.get("memory")
+    mem = _block(cfg, "memory", where)
     policy, num_pairs = None, 0
     if mem:
         options = {k: v for k, v in mem.items() if k not in ("policy", "num_pairs")}
@@ -112,6 +131,9 @@ def build_method(cfg: dict[str, Any]) -> Method:
     if policy is not None and sampling is None:
         raise ConfigError(f"{where}: a memory needs a sampling strategy (method.sampling=random or loss_aware).")
     head = cfg.get("loss_head")
+    if head is not None and not hasattr(head, "items"):
+        raise ConfigError(f"{where}: method.loss_head={head!r} must be a block (hidden, lr_scale, detach_input) "
+                          "or null.")
     if sampling == "loss_aware" and not head:
         raise ConfigError(f"{where}: sampling=loss_aware needs the loss-prediction head (method.loss_head).")
     unknown = sorted(set(head or {}) - {"hidden", "lr_scale", "detach_input"})
