@@ -62,13 +62,13 @@ class ResumableCSVLogger(CSVLogger):
     def __init__(self, *args, keep_until_step: int | None = None, resumed_domain: int | None = None,
                  resumed_before_step: int = 0, **kwargs):
         super().__init__(*args, **kwargs)
-        self._keep = (keep_until_step, resumed_domain, resumed_before_step)
+        self._resume_point = (keep_until_step, resumed_domain, resumed_before_step)
 
     @property
     def experiment(self) -> ExperimentWriter:
         if self._experiment is None:
             os.makedirs(self.root_dir, exist_ok=True)
-            self._experiment = _AppendingWriter(self.log_dir, *self._keep)
+            self._experiment = _AppendingWriter(self.log_dir, *self._resume_point)
         return self._experiment
 
 

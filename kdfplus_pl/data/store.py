@@ -348,9 +348,13 @@ class DomainStore:
         members = self.eval_group == group
         rows = self.eval_idx[members]
         pos = np.asarray(self.positions[rows], dtype=np.float64)  # UTM values need float64 (metrics.py)
-        runs, queries = self.runs[rows], np.flatnonzero(self.eval_query[members])
-        hits = cKDTree(pos).query_ball_point(pos[queries], r=self.thresholds.test)
-        return int(sum(1 for q, h in zip(queries, hits) if np.any(runs[h] != runs[q])))
+        runs = self.runs[rows]
+        # Every close pair at once (a per-query loop took 3.8 s on an Oxford-sized set, this 0.5 s; it
+        # runs at every store open). Being close is symmetric, so both ends of a cross-run pair are matched.
+        pairs = cKDTree(pos).query_pairs(self.thresholds.test, output_type="ndarray")
+        matched = np.zeros(len(rows), dtype=bool)
+        matched[pairs[runs[pairs[:, 0]] != runs[pairs[:, 1]]].ravel()] = True
+        return int((matched & self.eval_query[members]).sum())
 
     # ------------------------------------------------------------ eval truth
     def eval_arrays(self) -> dict[str, np.ndarray]:

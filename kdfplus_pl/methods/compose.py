@@ -67,7 +67,7 @@ def _part(name: str, kwargs: dict[str, Any], where: str) -> MethodPart:
 
 
 # A scalar where a block belongs is read as that block's main key, so ``method.memory=max_replacement``
-# (docs/methods.md, the Table V ablations) and ``method.rehearsal=true`` mean what they say.
+# (DESIGN.md's spelling of a Table V ablation) and ``method.rehearsal=true`` mean what they say.
 SHORTHANDS = {"distill": ("name", str), "memory": ("policy", str), "rehearsal": ("enabled", bool),
               "fusion": ("enabled", bool)}
 
