@@ -266,6 +266,9 @@ class _State:
     # sequences): {step: {domain: {set: R@1}}}
     per_group: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
     nonfinite_steps: int = 0  # training steps skipped for a NaN / infinite loss
+    # The checkpoint a resume found for the interrupted domain (checked once: reading and hashing a
+    # large checkpoint takes about a second); not saved.
+    resume_found: dict[int, Path | None] = field(default_factory=dict)
 
     def checkpoint(self, module: ContinualLPRModule, buffer: MemoryBuffer | None) -> dict[str, Any]:
         return {
@@ -377,6 +380,7 @@ def _log_resume_point(state: _State, run_dir: Path, completed: int) -> dict[str,
     domain before the training step its checkpoint holds (training goes on from there, not redoing them)."""
     t = state.done + 1
     path = resume_checkpoint(run_dir / "domains" / f"{t}_{state.names[t]}") if t < len(state.names) else None
+    state.resume_found[t] = path
     steps = 0
     if path is not None:
         steps = int(torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("global_step", 0))
@@ -429,7 +433,12 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
         # DistributedSampler cannot be put into a batch sampler.
         use_distributed_sampler=False,
     )
-    resume_from = None if trainer.fast_dev_run else resume_checkpoint(ckpt_dir)
+    if trainer.fast_dev_run:
+        resume_from = None
+    elif t in state.resume_found:
+        resume_from = state.resume_found.pop(t)
+    else:
+        resume_from = resume_checkpoint(ckpt_dir)
     trainer.fit(module, datamodule=dm, ckpt_path=str(resume_from) if resume_from else None)
     if trainer.interrupted:
         raise KeyboardInterrupt("training interrupted; rerun the same command to resume")

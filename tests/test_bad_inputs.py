@@ -51,6 +51,22 @@ def test_query_set_without_true_matches_is_named(tmp_path):
         _toy(tmp_path, evaluation={"kind": "single_session", "exclusion_s": 1e6})
 
 
+def test_single_session_truth_count_is_the_metrics_revisit_count(tmp_path):
+    """The store's check counts exactly the revisits the metric scores (same database, radius, float64)."""
+    from kdfplus_pl.metrics import single_session_recall
+
+    rng = np.random.default_rng(3)
+    n = 300
+    pos = np.cumsum(rng.normal(0, 3, (n, 2)), 0) % 60.0  # a wrapped walk: many revisits, many not
+    ts = np.sort(rng.integers(0, 200, n)).astype(float)  # tied timestamps on purpose
+    store = _toy(tmp_path, clouds=np.zeros((n, 8, 3), np.float32), positions=pos, runs=np.zeros(n, int),
+                 timestamps=ts, train_mask=np.ones(n, bool), eval_mask=np.ones(n, bool),
+                 query_mask=np.ones(n, bool), evaluation={"kind": "single_session", "exclusion_s": 30.0})
+    scored = single_session_recall(rng.normal(size=(n, 4)).astype(np.float32), pos, ts, threshold=10, exclusion_s=30.0)
+    assert 0 < scored["num_queries"] < n
+    assert store.eval_truth_count(0) == scored["num_queries"]
+
+
 def test_runs_that_never_meet_are_named(tmp_path):
     """Multi-session: two runs 1 km apart give no cross-run match, so Recall@1 would be NaN."""
     pos = np.stack([np.arange(40) % 20 * 4.0 + np.repeat([0.0, 1000.0], 20), np.zeros(40)], 1)

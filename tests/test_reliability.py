@@ -49,6 +49,18 @@ def test_resume_with_changed_settings_says_what_changed(compose_cfg, tiny_stores
     run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}", "eval.batch_size=7", "trainer.enable_progress_bar=false"))
 
 
+def test_a_resume_checks_the_interrupted_domains_checkpoint_once(compose_cfg, tiny_stores, tmp_path, monkeypatch):
+    """Hashing and loading a large checkpoint takes about a second: the log setup and the training share it."""
+    import kdfplus_pl.protocol as protocol
+
+    run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}"))
+    checked, check = [], protocol.resume_checkpoint
+    monkeypatch.setattr(protocol, "resume_checkpoint", lambda d: checked.append(Path(d).name) or check(d))
+    summary = run(compose_cfg("protocol.stop_after=2", *ONE[1:], f"output.run_dir={tmp_path / 'run'}"))
+    assert summary["completed_steps"] == 2
+    assert len(checked) == 1 and checked[0].startswith("1_"), checked
+
+
 def test_config_changes_lists_added_and_removed_keys():
     old = {"a": {"b": 1, "c": 2}, "output": {"root": "x"}}
     new = {"a": {"b": 1, "d": 3}, "output": {"root": "y"}}

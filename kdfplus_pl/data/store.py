@@ -334,12 +334,17 @@ class DomainStore:
         from scipy.spatial import cKDTree
 
         rows = self.eval_idx[self.eval_group == group]
-        t = self.timestamps[rows]
+        t = np.asarray(self.timestamps[rows], dtype=np.float64)
         order = np.argsort(t, kind="stable")
-        t, pos = t[order], self.positions[rows][order]
+        t, pos = t[order], np.asarray(self.positions[rows], dtype=np.float64)[order]  # float64 as metrics.py
+        # Frame q's database is the prefix [0, size[q)) of frames more than exclusion_s older (metrics.py).
         size = np.searchsorted(t, t - float(self.evaluation["exclusion_s"]), side="left")
-        hits = cKDTree(pos).query_ball_point(pos, r=self.thresholds.test)
-        return int(sum(1 for q, h in enumerate(hits) if size[q] > 0 and min(h) < size[q]))
+        # All close pairs at once, as in multi_session_truth_count; in time order a < b, and only the later
+        # frame b can have the earlier one in its database (size[a] <= a < b).
+        pairs = cKDTree(pos).query_pairs(self.thresholds.test, output_type="ndarray")
+        revisit = np.zeros(len(rows), dtype=bool)
+        revisit[pairs[pairs[:, 0] < size[pairs[:, 1]], 1]] = True
+        return int(revisit.sum())
 
     def multi_session_truth_count(self, group: int) -> int:
         """Multi-session: how many queries of evaluation set ``group`` have a true match in another run."""
