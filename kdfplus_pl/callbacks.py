@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 import lightning as L
@@ -125,5 +126,15 @@ class CheckpointOnSigterm(L.Callback):
 
         from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-        if isinstance(exception, SIGTERMException):
-            trainer.save_checkpoint(Path(trainer.default_root_dir) / "hpc_ckpt_sigterm.ckpt")
+        if not isinstance(exception, SIGTERMException):
+            return
+        progress = trainer.fit_loop.epoch_loop.batch_progress  # what Lightning's epoch loop ends on
+        if progress.is_last_batch or progress.current.ready >= trainer.num_training_batches:
+            # Stopped after an epoch's last batch: a checkpoint now would miss the epoch-end hooks (the batch
+            # growth decision, the LR schedule) and resume drifting (DomainCheckpoint); the epoch-end
+            # last.ckpt, or the one before it and a redo, is the consistent state.
+            print("[kdfplus] SIGTERM at an epoch's end: no new checkpoint; the rerun resumes from the last one",
+                  file=sys.stderr, flush=True)
+            return
+        trainer.save_checkpoint(Path(trainer.default_root_dir) / "hpc_ckpt_sigterm.ckpt")
+        print("[kdfplus] SIGTERM: checkpoint hpc_ckpt_sigterm.ckpt written", file=sys.stderr, flush=True)

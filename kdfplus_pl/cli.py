@@ -52,8 +52,8 @@ def _guarded(fn):
             print(f"\nkdfplus: error: {exc}", file=sys.stderr, flush=True)
             sys.exit(2)
         except SIGTERMException:
-            # A checkpoint was written (CheckpointOnSigterm); exit like a terminated process.
-            print("\nkdfplus: terminated (SIGTERM); checkpoint written, rerun the same command to resume.",
+            # CheckpointOnSigterm has said which checkpoint holds the state; exit like a terminated process.
+            print("\nkdfplus: terminated (SIGTERM); rerun the same command to resume from the last checkpoint.",
                   file=sys.stderr, flush=True)
             sys.exit(143)
 

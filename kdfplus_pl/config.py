@@ -37,6 +37,13 @@ def _check(cond: bool, message: str) -> None:
         raise ConfigError(message)
 
 
+def protocol_steps(cfg: DictConfig) -> int:
+    """How many training stages a run has: one for joint training, else the first protocol.stop_after
+    domains (all by default). protocol.run and the sweep's pruner (never after the last) both use it."""
+    T = len(domain_configs(cfg))
+    return 1 if is_joint(cfg) else min(cfg.protocol.get("stop_after") or T, T)
+
+
 def validate_config(cfg: DictConfig) -> None:
     T = len(domain_configs(cfg))
     _check(cfg.loss.margin >= 0, f"loss.margin={cfg.loss.margin} is negative; the triplet margin must be >= 0 (paper: 0.2).")

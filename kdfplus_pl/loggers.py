@@ -86,16 +86,22 @@ def _wandb_key_available() -> bool:
 
 def make_wandb_logger(save_dir: str, project: str = "kdfplus-pl", group: str | None = None, name: str | None = None,
                       tags: list[str] | None = None, entity: str | None = None, offline: bool | None = None):
-    """A WandbLogger that never hangs and continues its own run after a requeue.
+    """A WandbLogger that never hangs or fails a run, and continues its own run after a requeue.
 
-    Offline whenever ``WANDB_MODE`` says so or no API key is configured (sync later with
-    ``slurm/wandb_sync.sh``). The run id is kept in ``<run folder>/wandb_id.txt``: a requeued or
-    resumed protocol run logs into the same wandb run (``resume="allow"``).
+    ``WANDB_MODE=disabled``: no wandb logger (None; the CSV log stays on). Offline whenever
+    ``WANDB_MODE`` says so or no API key is configured; online otherwise, started here, so that a
+    node without network (a key on a shared home, no route out) falls back to offline with a
+    warning instead of failing later. The run id is kept in ``<run folder>/wandb_id.txt``: online, a
+    requeued or resumed protocol run logs into the same wandb run (``resume="allow"``); offline,
+    each restart writes one more ``offline-run-*-<id>`` folder, and ``slurm/wandb_sync.sh`` uploads
+    the pieces of one id into that one run, in the order they started.
     """
     import wandb
-    from lightning.pytorch.loggers import WandbLogger
 
     mode = os.environ.get("WANDB_MODE", "")
+    if mode == "disabled":
+        print("[kdfplus] WANDB_MODE=disabled: no wandb logging (the CSV log stays on)", flush=True)
+        return None
     if offline is None:
         offline = mode in ("offline", "dryrun") or not _wandb_key_available()
     id_file = os.path.join(save_dir, "wandb_id.txt")
@@ -106,12 +112,30 @@ def make_wandb_logger(save_dir: str, project: str = "kdfplus-pl", group: str | N
         os.makedirs(save_dir, exist_ok=True)
         with open(id_file, "w") as f:
             f.write(run_id)
-    return WandbLogger(
-        save_dir=save_dir, project=project, group=group, name=name or os.path.basename(os.path.normpath(save_dir)),
-        tags=list(tags or []), entity=entity, offline=offline, id=run_id, resume="allow",
-        # A bounded start: a cluster node without network must not wait forever.
-        settings=wandb.Settings(init_timeout=60, silent=True),
-    )
+
+    def logger(offline: bool):
+        from lightning.pytorch.loggers import WandbLogger
+
+        return WandbLogger(
+            save_dir=save_dir, project=project, group=group, name=name or os.path.basename(os.path.normpath(save_dir)),
+            tags=list(tags or []), entity=entity, offline=offline, id=run_id, resume="allow",
+            # A bounded start: a cluster node without network must not wait forever.
+            settings=wandb.Settings(init_timeout=60, silent=True),
+        )
+
+    if offline:
+        return logger(True)
+    online = logger(False)
+    try:
+        online.experiment  # noqa: B018 -- starts the run now, where a failure can still fall back
+    except Exception as exc:  # wandb's CommError / UsageError, a timeout, a refused key
+        if wandb.run is not None:
+            wandb.finish(exit_code=1)
+        print(f"[kdfplus] warning: wandb could not start online ({type(exc).__name__}: {str(exc)[:200]}); "
+              "logging offline instead. Upload later with slurm/wandb_sync.sh; set WANDB_MODE=offline to "
+              "skip the attempt.", flush=True)
+        return logger(True)
+    return online
 
 
 def _is_wandb(logger) -> bool:

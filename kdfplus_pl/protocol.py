@@ -31,8 +31,9 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from kdfplus_pl.callbacks import BatchExpansion, CheckpointOnSigterm, FaultPoints, MemoryUpdate
+from kdfplus_pl.requeue import RequeueOnWarning, requeue_active, requeue_on_warning
 from kdfplus_pl.checkpoints import AtomicCheckpointIO, DomainCheckpoint, load_checked, resume_checkpoint, save_checked
-from kdfplus_pl.config import domain_configs, is_joint, validate_config
+from kdfplus_pl.config import domain_configs, is_joint, protocol_steps, validate_config
 from kdfplus_pl.data.datamodule import DomainDataModule
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.data.store import DomainStore
@@ -149,6 +150,33 @@ def check_buildable(cfg: DictConfig) -> None:
     build_method(OmegaConf.to_container(cfg.method, resolve=True))
     with torch.device("meta"):
         instantiate_backbone(cfg)
+    check_environment(cfg)
+
+
+def check_environment(cfg: DictConfig) -> None:
+    """What this machine must have for ``cfg``: a CUDA GPU for trainer=gpu, the extras a logger needs.
+
+    Otherwise Lightning and Hydra fail only at the first domain's training, after the data preparation
+    and the untrained evaluation, with a traceback that does not say what to install.
+    """
+    accel = str(cfg.trainer.get("accelerator", "cpu"))
+    if accel in ("gpu", "cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"trainer.accelerator={accel}, but this torch ({torch.__version__}) sees no CUDA GPU. Fix: run on a "
+                "GPU node with your cluster's CUDA build of torch 2.11-2.14 (docs/cluster.md, step 1; `make setup` "
+                "installs the CPU build), or use trainer=default.")
+        devices = cfg.trainer.get("devices", 1)
+        if isinstance(devices, int) and devices > torch.cuda.device_count():
+            raise ConfigError(f"trainer.devices={devices}, but only {torch.cuda.device_count()} CUDA GPU(s) are "
+                              "visible. Fix: lower trainer.devices or ask the scheduler for more GPUs.")
+    for name, spec in (cfg.get("logger") or {}).items():
+        if spec is not None and "wandb" in str(spec.get("_target_", "")).lower():
+            try:
+                import wandb  # noqa: F401
+            except ImportError as exc:
+                raise ConfigError(f"logger={name} needs wandb ({exc}). Fix: pip install -e \".[wandb]\", or "
+                                  "use logger=csv.") from exc
 
 
 def build_module(cfg: DictConfig) -> ContinualLPRModule:
@@ -176,7 +204,9 @@ def _make_loggers(cfg: DictConfig, run_dir: Path, resume: dict[str, Any]) -> lis
         if spec is None:
             continue
         extra = resume if "ResumableCSVLogger" in str(spec.get("_target_", "")) else {}
-        loggers.append(instantiate(spec, save_dir=str(run_dir), **extra))
+        made = instantiate(spec, save_dir=str(run_dir), **extra)
+        if made is not None:  # a backend may decline (WANDB_MODE=disabled)
+            loggers.append(made)
     return loggers
 
 
@@ -239,12 +269,13 @@ def _check_memory_fits(cfg: DictConfig, stores: list[DomainStore]) -> None:
 def requeue_plugins() -> dict[str, Any]:
     """Exactly one requeue owner per launch path.
 
-    sbatch (slurm/train.sbatch): Lightning's SLURMEnvironment (auto-detected, auto_requeue) saves an
-    hpc checkpoint on SIGUSR1 and runs ``scontrol requeue``. Hydra's submitit launcher requeues on its
-    own, so there (``KDFPLUS_REQUEUE_OWNER=submitit``, set by conf/hydra/launcher/slurm.yaml)
-    Lightning's auto-requeue is switched off.
+    sbatch (slurm/train.sbatch): the protocol owns SLURM's warning signal for the whole run
+    (kdfplus_pl/requeue.py: a checkpoint between batches during training, then ``scontrol requeue``),
+    so Lightning's SLURMEnvironment gets ``auto_requeue=False``: Lightning's handler would exist only
+    inside fit. Hydra's submitit launcher requeues on its own (``KDFPLUS_REQUEUE_OWNER=submitit``, set
+    by conf/hydra/launcher/slurm.yaml), so there neither requeues.
     """
-    if os.environ.get("KDFPLUS_REQUEUE_OWNER") == "submitit":
+    if os.environ.get("KDFPLUS_REQUEUE_OWNER") == "submitit" or requeue_active():
         from lightning.pytorch.plugins.environments import SLURMEnvironment
 
         return {"plugins": [SLURMEnvironment(auto_requeue=False)]}
@@ -316,7 +347,8 @@ def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> 
     # other DDP ranks of the same run share the folder on purpose.
     lock = RunLock(run_dir).acquire() if process_rank() == 0 else None
     try:
-        return _run_locked(cfg, run_dir, domains, on_step, t_start)
+        with requeue_on_warning():  # SLURM's warning signal at any moment of the run requeues the job
+            return _run_locked(cfg, run_dir, domains, on_step, t_start)
     finally:
         if lock is not None:
             lock.release()
@@ -358,11 +390,9 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
     loggers = _make_loggers(cfg, run_dir, _log_resume_point(state, run_dir, completed)) if writer else []
     module.protocol_loggers = loggers
     log_config(loggers, OmegaConf.to_container(cfg, resolve=True))
-    joint = is_joint(cfg)
     try:
         # Joint training (the upper bound) is one stage on every domain's clouds at once.
-        last = 1 if joint else min(cfg.protocol.get("stop_after") or T, T)
-        for t in range(state.done + 1, last):
+        for t in range(state.done + 1, protocol_steps(cfg)):
             _train_domain(cfg, t, state, stores, module, buffer, run_dir, progress_bar)
             log_recall_matrix(loggers, names, state.R)
             if on_step is not None:
@@ -421,7 +451,7 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
         dirpath=ckpt_dir, save_last=True, save_top_k=0, every_n_epochs=None if steps else 1,
         every_n_train_steps=steps,
     )
-    callbacks = [expansion, CheckpointOnSigterm(), checkpoint]
+    callbacks = [expansion, CheckpointOnSigterm(), checkpoint, *([RequeueOnWarning()] if requeue_active() else [])]
     if os.environ.get("KDFPLUS_FAULT") or os.environ.get("KDFPLUS_FAULT_TRACE"):
         callbacks.append(FaultPoints())
     # Checkpoints are written atomically with a checksum and a previous copy (kdfplus_pl/checkpoints.py).

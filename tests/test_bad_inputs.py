@@ -108,3 +108,29 @@ def test_method_and_backbone_typos_fail_before_any_data_is_prepared(compose_cfg,
     assert "preparing domain" not in capsys.readouterr().out
     assert not (tmp_path / "out").exists()  # no run folder left behind
     assert not (tmp_path / "data").exists() or not any((tmp_path / "data").rglob("*.npy"))
+
+
+def test_gpu_trainer_without_a_gpu_fails_before_any_data_is_prepared(compose_cfg, tmp_path, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ConfigError, match=r"trainer.accelerator=gpu, but this torch .* sees no CUDA GPU\. Fix: run on "
+                                          r"a GPU node .*docs/cluster.md"):
+        # (the tiny preset's CPU trainer, with the GPU preset's accelerator; one short step if the check were gone)
+        run(compose_cfg("trainer.accelerator=gpu", "protocol.stop_after=1", f"data.root={tmp_path / 'data'}",
+                        f"output.root={tmp_path / 'out'}"))
+    assert not (tmp_path / "data").exists() and not (tmp_path / "out").exists()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(ConfigError, match=r"trainer.devices=4, but only 1 CUDA GPU\(s\) are visible"):
+        run(compose_cfg("trainer.accelerator=gpu", "trainer.devices=4", "protocol.stop_after=1",
+                        f"output.root={tmp_path / 'out'}"))
+
+
+def test_wandb_logger_without_wandb_installed_names_the_extra(compose_cfg, tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "wandb", None)  # `import wandb` raises ImportError
+    with pytest.raises(ConfigError, match=r'logger=wandb needs wandb .*pip install -e "\.\[wandb\]"'):
+        run(compose_cfg("logger=wandb", f"output.root={tmp_path / 'out'}"))
+    assert not (tmp_path / "out").exists()

@@ -83,11 +83,20 @@ def test_run_folder_rule(compose_cfg, monkeypatch, tmp_path):
 
 
 def test_one_requeue_owner(monkeypatch):
+    from kdfplus_pl.requeue import requeue_active
+
+    for k in [k for k in os.environ if k.startswith("SLURM_")]:
+        monkeypatch.delenv(k)
     monkeypatch.delenv("KDFPLUS_REQUEUE_OWNER", raising=False)
-    assert requeue_plugins() == {}  # sbatch path: Lightning's auto-detected SLURMEnvironment requeues
+    assert requeue_plugins() == {} and not requeue_active()  # not under SLURM: nobody requeues
+    monkeypatch.setenv("SLURM_NTASKS", "1")
+    monkeypatch.setenv("SLURM_JOB_NAME", "kdfplus")
+    assert requeue_active()  # sbatch path: the protocol owns the warning signal (kdfplus_pl/requeue.py) ...
+    (env,) = requeue_plugins()["plugins"]
+    assert env.auto_requeue is False  # ... so Lightning does not requeue as well
     monkeypatch.setenv("KDFPLUS_REQUEUE_OWNER", "submitit")
     (env,) = requeue_plugins()["plugins"]
-    assert env.auto_requeue is False
+    assert env.auto_requeue is False and not requeue_active()  # submitit requeues on its own
 
 
 COMMON = [*TINY, "trainer.limit_train_batches=4", "trainer.max_epochs=2", "protocol.stop_after=2",
@@ -101,8 +110,15 @@ def uninterrupted(compose_cfg, tiny_stores, data_root, tmp_path_factory):
     return run(compose_cfg(*COMMON, f"data.root={data_root}", f"output.root={tmp_path_factory.mktemp('ref')}"))
 
 
-@pytest.mark.parametrize("signal_name", ["USR1", "TERM"])
-def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(uninterrupted, data_root, tmp_path, signal_name):
+@pytest.mark.parametrize("fault, checkpoint", [
+    ("train_step:6:USR1", "hpc_ckpt_requeue.ckpt"),  # mid-epoch: a checkpoint between batches, then the requeue
+    ("train_step:4:USR1", None),  # an epoch's last batch: the epoch-end last.ckpt serves, requeue at the next batch
+    ("evaluate:1:USR1", None),  # outside training: requeue at once, resume from the protocol's checkpoints
+    ("train_step:6:TERM", "hpc_ckpt_sigterm.ckpt"),
+    ("train_step:4:TERM", None),  # after an epoch's last batch: no checkpoint that would miss the epoch end
+])
+def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(uninterrupted, data_root, tmp_path,
+                                                                           fault, checkpoint):
     common = [*COMMON, f"data.root={data_root}"]
     ref = uninterrupted
 
@@ -116,21 +132,46 @@ def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(unint
                SLURM_JOB_ID="4242", SLURM_NTASKS="1", SLURM_NTASKS_PER_NODE="1", SLURM_JOB_NAME="kdfplus", SLURM_NNODES="1",
                SLURM_NODEID="0", SLURM_PROCID="0", SLURM_LOCALID="0", SLURM_NODELIST="node1")
     cmd = [str(Path(sys.executable).with_name("kdfplus-train")), *common, f"output.root={tmp_path / 'slurm'}"]
-    first = subprocess.run(cmd, env={**env, "KDFPLUS_FAULT": f"train_step:6:{signal_name}"},
-                           capture_output=True, text=True, timeout=300)
-    if signal_name == "USR1":  # Lightning saves hpc_ckpt_<n> and requeues; the fake scontrol stops the job
+    first = subprocess.run(cmd, env={**env, "KDFPLUS_FAULT": fault}, capture_output=True, text=True, timeout=300)
+    if fault.endswith("USR1"):  # the warning requeues; the fake scontrol stops the job as SLURM would
         assert first.returncode == -9, first.stdout[-2000:] + first.stderr[-2000:]
         assert (tmp_path / "scontrol.log").read_text().split() == ["requeue", "4242"]
+        assert "SLURM warning signal" in first.stderr
     else:  # SIGTERM: a checkpoint at the next batch boundary, then exit 143
         assert first.returncode == 143, first.stdout[-2000:] + first.stderr[-2000:]
-        assert "checkpoint written" in first.stderr
+        assert "rerun the same command to resume" in first.stderr
     (run_dir,) = (tmp_path / "slurm").glob("slurm-4242-*")
-    hpc = list((run_dir / "domains").glob("*/hpc_ckpt_*.ckpt"))
-    assert hpc, "no hpc checkpoint written on the preemption signal"
+    written = sorted(p.name for p in (run_dir / "domains").glob("*/hpc_ckpt_*.ckpt"))
+    assert written == ([checkpoint] if checkpoint else []), written
     second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
     res = json.loads((run_dir / "results.json").read_text())
     assert res["recall_at_1"] == ref["recall_at_1"]
+
+
+def test_wandb_sync_uploads_each_runs_restart_pieces_together_oldest_first(tmp_path):
+    """Offline, each restart of a run writes one more offline-run-<time>-<id> folder: one sync per id."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "wandb").write_text('#!/usr/bin/env bash\necho "$@" >> "$FAKE_LOG"\n')
+    (bin_dir / "wandb").chmod(0o755)
+    pieces = {"a/wandb": ["offline-run-20261216_110000-abc", "offline-run-20261216_100000-abc"],
+              "b/wandb": ["offline-run-20261216_090000-xyz"]}
+    for folder, names in pieces.items():
+        for name in names:
+            (tmp_path / "out" / folder / name).mkdir(parents=True)
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "FAKE_LOG": str(tmp_path / "wandb.log")}
+    proc = subprocess.run(["bash", str(REPO / "slurm" / "wandb_sync.sh"), str(tmp_path / "out")], env=env,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    a = tmp_path / "out" / "a" / "wandb"
+    assert (tmp_path / "wandb.log").read_text().splitlines() == [
+        f"sync --id abc {a / 'offline-run-20261216_100000-abc'} {a / 'offline-run-20261216_110000-abc'}",
+        f"sync --id xyz {tmp_path / 'out' / 'b' / 'wandb' / 'offline-run-20261216_090000-xyz'}",
+    ]
+    empty = subprocess.run(["bash", str(REPO / "slurm" / "wandb_sync.sh"), str(tmp_path / "none")], env=env,
+                           capture_output=True, text=True)
+    assert empty.returncode == 0 and "no offline wandb runs" in empty.stdout
 
 
 def test_submitit_launcher_config_composes():

@@ -72,3 +72,34 @@ def test_a_failed_run_finishes_its_wandb_run_as_failed(compose_cfg, tiny_stores,
     assert exit_codes == [1] and wandb.run is None  # finished, in a failed state
     run_dir = next(tmp_path.glob("*/wandb_id.txt")).parent
     assert b"my_study" in _record(run_dir, (b"my_study",))  # grouped by the sweep study
+
+
+def test_wandb_mode_disabled_means_no_wandb_logger(compose_cfg, tmp_path, monkeypatch, capsys):
+    """WANDB_MODE=disabled is honoured (Lightning would turn it into an offline run)."""
+    from kdfplus_pl.protocol import _make_loggers
+
+    monkeypatch.setenv("WANDB_MODE", "disabled")
+    loggers = _make_loggers(compose_cfg("logger=wandb"), tmp_path, {})
+    assert [type(lg).__name__ for lg in loggers] == ["ResumableCSVLogger"]
+    assert "WANDB_MODE=disabled: no wandb logging" in capsys.readouterr().out
+    assert not (tmp_path / "wandb").exists()
+
+
+def test_wandb_that_cannot_start_online_falls_back_to_offline(tmp_path, monkeypatch, capsys):
+    """A key but no network (a compute node): a warning and an offline run, not a failed run."""
+    import wandb
+
+    from kdfplus_pl.loggers import make_wandb_logger
+
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    monkeypatch.setenv("WANDB_API_KEY", "x" * 40)
+
+    def no_network(*a, **k):
+        raise wandb.errors.CommError("context deadline exceeded")
+
+    monkeypatch.setattr(wandb, "init", no_network)
+    lg = make_wandb_logger(str(tmp_path))
+    assert lg is not None and lg._offline is True
+    out = capsys.readouterr().out
+    assert "wandb could not start online (CommError: context deadline exceeded); logging offline" in out
+    assert lg._wandb_init["id"] == (tmp_path / "wandb_id.txt").read_text().strip()  # the same run id

@@ -1,0 +1,129 @@
+"""SLURM's warning signal (``--signal=SIGUSR1@120``) at any moment of a run: checkpoint if needed, requeue.
+
+Lightning's own SIGUSR1 handler exists only inside ``Trainer.fit``. A warning that lands anywhere
+else (data preparation, a domain's evaluation, the memory update, a sweep's ask/tell) met the
+default action, which kills the process without ``scontrol requeue``: the job was lost. So the
+protocol and the sweep worker own the signal for their whole life (:func:`requeue_on_warning`):
+
+- outside training the handler requeues at once; the requeued job resumes from the protocol's
+  checkpoints (the finished domains and the interrupted domain's ``last.ckpt``) and redoes the
+  boundary work, which is deterministic (tests/test_faults.py);
+- inside training it only raises a flag, and :class:`RequeueOnWarning` acts at the next batch
+  boundary: it writes ``hpc_ckpt_requeue.ckpt`` (the protocol resumes from the newest checkpoint)
+  and requeues. A checkpoint taken between two batches is consistent, unlike one written from
+  inside a signal handler in the middle of a step. Not on an epoch's last batch, where the
+  epoch-end hooks have not yet run (see :class:`kdfplus_pl.checkpoints.DomainCheckpoint`): there
+  the epoch-end ``last.ckpt`` serves, and the requeue waits for the next batch or the end of fit.
+
+Because a handler is installed, Lightning does not install its own (it never replaces one), so
+there is exactly one requeue owner. Not active under Hydra's submitit launcher, which requeues on
+its own (``KDFPLUS_REQUEUE_OWNER=submitit``), nor outside SLURM.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import lightning as L
+
+from kdfplus_pl.utils import process_rank
+
+
+def requeue_active() -> bool:
+    """Under SLURM (Lightning's own test for it) and without submitit owning the requeue."""
+    from lightning.fabric.plugins.environments import SLURMEnvironment
+
+    return SLURMEnvironment.detect() and os.environ.get("KDFPLUS_REQUEUE_OWNER") != "submitit"
+
+
+def slurm_job_id() -> str:
+    """The id ``scontrol requeue`` takes: ``<array job>_<task>`` for array tasks, else the job id."""
+    array = os.environ.get("SLURM_ARRAY_JOB_ID")
+    job = f"{array}_{os.environ.get('SLURM_ARRAY_TASK_ID', '0')}" if array else os.environ.get("SLURM_JOB_ID", "")
+    if not re.fullmatch(r"[0-9_]+", job):
+        raise RuntimeError(f"cannot requeue: SLURM job id {job!r} is not numeric")
+    return job
+
+
+def requeue_job(where: str) -> None:
+    """Rank 0 asks SLURM to requeue this job (SLURM then stops this one and starts it again)."""
+    if process_rank() != 0:
+        return
+    job = slurm_job_id()
+    print(f"[kdfplus] SLURM warning signal {where}: requeueing job {job}; the requeued job resumes from "
+          "the last checkpoint", file=sys.stderr, flush=True)
+    rc = subprocess.call(["scontrol", "requeue", job])
+    if rc != 0:
+        print(f"[kdfplus] warning: `scontrol requeue {job}` failed (exit {rc}); rerun the same command to "
+              "resume from the last checkpoint", file=sys.stderr, flush=True)
+
+
+class _Warning:
+    """The process-wide state: whether fit is running, and whether a warning arrived during it."""
+
+    in_fit = False
+    requested = False
+
+
+def _on_warning(signum, frame) -> None:
+    if _Warning.in_fit:
+        _Warning.requested = True  # RequeueOnWarning acts at the next batch boundary
+    else:
+        requeue_job("outside training")
+
+
+@contextmanager
+def requeue_on_warning() -> Iterator[None]:
+    """Own SIGUSR1 for a whole run or sweep worker (nested uses keep the outer handler)."""
+    if not requeue_active() or signal.getsignal(signal.SIGUSR1) is _on_warning:
+        yield
+        return
+    previous = signal.signal(signal.SIGUSR1, _on_warning)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
+
+
+class RequeueOnWarning(L.Callback):
+    """Inside ``Trainer.fit``: on the flag, a checkpoint between two batches, then the requeue."""
+
+    def on_fit_start(self, trainer, pl_module) -> None:
+        _Warning.in_fit, _Warning.requested = True, False
+
+    def _requested(self, trainer) -> bool:
+        # Every DDP rank must take the checkpoint together (it is collective): agree on the flag.
+        if trainer.world_size > 1:
+            return bool(trainer.strategy.reduce_boolean_decision(_Warning.requested, all=False))
+        return _Warning.requested
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        # A warning on an epoch's last batch: the epoch-end last.ckpt holds the state; requeue now.
+        if batch_idx == 0 and self._requested(trainer):
+            self._requeue("during training (after the epoch-end checkpoint)")
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if batch_idx + 1 >= trainer.num_training_batches or not self._requested(trainer):
+            return
+        trainer.save_checkpoint(Path(trainer.default_root_dir) / "hpc_ckpt_requeue.ckpt")
+        self._requeue("during training (checkpoint hpc_ckpt_requeue.ckpt written)")
+
+    def on_fit_end(self, trainer, pl_module) -> None:
+        self.teardown(trainer, pl_module, "fit")
+        if _Warning.requested:  # the warning came on the last batch of the last epoch
+            self._requeue("at the end of training (after the last checkpoint)")
+
+    def teardown(self, trainer, pl_module, stage: str) -> None:
+        _Warning.in_fit = False
+
+    @staticmethod
+    def _requeue(where: str) -> None:
+        _Warning.requested = False
+        requeue_job(where)
