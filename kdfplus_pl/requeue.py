@@ -43,26 +43,30 @@ def requeue_active() -> bool:
     return SLURMEnvironment.detect() and os.environ.get("KDFPLUS_REQUEUE_OWNER") != "submitit"
 
 
-def slurm_job_id() -> str:
+def slurm_job_id() -> str | None:
     """The id ``scontrol requeue`` takes: ``<array job>_<task>`` for array tasks, else the job id."""
     array = os.environ.get("SLURM_ARRAY_JOB_ID")
     job = f"{array}_{os.environ.get('SLURM_ARRAY_TASK_ID', '0')}" if array else os.environ.get("SLURM_JOB_ID", "")
-    if not re.fullmatch(r"[0-9_]+", job):
-        raise RuntimeError(f"cannot requeue: SLURM job id {job!r} is not numeric")
-    return job
+    return job if re.fullmatch(r"[0-9_]+", job) else None
 
 
 def requeue_job(where: str) -> None:
-    """Rank 0 asks SLURM to requeue this job (SLURM then stops this one and starts it again)."""
+    """Rank 0 asks SLURM to requeue this job (SLURM then stops this one and starts it again).
+
+    Runs inside a signal handler too, so it never raises: an exception there would surface at an
+    arbitrary line of the run."""
     if process_rank() != 0:
         return
     job = slurm_job_id()
     print(f"[kdfplus] SLURM warning signal {where}: requeueing job {job}; the requeued job resumes from "
           "the last checkpoint", file=sys.stderr, flush=True)
-    rc = subprocess.call(["scontrol", "requeue", job])
+    try:
+        rc = subprocess.call(["scontrol", "requeue", job]) if job else f"no numeric SLURM job id ({job!r})"
+    except OSError as exc:  # no scontrol on this node's PATH
+        rc = f"{type(exc).__name__}: {exc}"
     if rc != 0:
-        print(f"[kdfplus] warning: `scontrol requeue {job}` failed (exit {rc}); rerun the same command to "
-              "resume from the last checkpoint", file=sys.stderr, flush=True)
+        print(f"[kdfplus] warning: `scontrol requeue {job}` failed ({rc}); rerun the same command to resume "
+              "from the last checkpoint", file=sys.stderr, flush=True)
 
 
 class _Warning:

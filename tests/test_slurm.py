@@ -187,3 +187,18 @@ def test_submitit_launcher_config_composes():
     launcher = cfg.hydra.launcher
     assert "submitit" in launcher._target_ and launcher.max_num_timeout == 3
     assert "export KDFPLUS_REQUEUE_OWNER=submitit" in list(launcher.setup)
+
+
+def test_a_failed_requeue_is_reported_and_never_raises(monkeypatch, capsys):
+    """requeue_job runs inside the signal handler: an exception there would surface at a random line."""
+    from kdfplus_pl import requeue
+
+    monkeypatch.delenv("SLURM_ARRAY_JOB_ID", raising=False)
+    monkeypatch.setenv("SLURM_JOB_ID", "4242")
+    monkeypatch.setenv("PATH", "/nonexistent")  # no scontrol
+    requeue.requeue_job("outside training")
+    monkeypatch.setenv("SLURM_JOB_ID", "4242; rm -rf /")
+    requeue.requeue_job("outside training")
+    err = capsys.readouterr().err
+    assert "`scontrol requeue 4242` failed (FileNotFoundError" in err
+    assert "no numeric SLURM job id" in err and err.count("rerun the same command to resume") == 2
