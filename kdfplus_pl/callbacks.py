@@ -7,6 +7,7 @@ from typing import Any
 
 import lightning as L
 
+from kdfplus_pl.checkpoints import is_epochs_last_batch
 from kdfplus_pl.errors import ConfigError
 
 
@@ -128,11 +129,10 @@ class CheckpointOnSigterm(L.Callback):
 
         if not isinstance(exception, SIGTERMException):
             return
-        progress = trainer.fit_loop.epoch_loop.batch_progress  # what Lightning's epoch loop ends on
-        if progress.is_last_batch or progress.current.ready >= trainer.num_training_batches:
-            # Stopped after an epoch's last batch: a checkpoint now would miss the epoch-end hooks (the batch
-            # growth decision, the LR schedule) and resume drifting (DomainCheckpoint); the epoch-end
-            # last.ckpt, or the one before it and a redo, is the consistent state.
+        progress = trainer.fit_loop.epoch_loop.batch_progress  # the batches started in this epoch
+        if progress.is_last_batch or is_epochs_last_batch(trainer, progress.current.ready - 1):
+            # Stopped after an epoch's last batch: the epoch-end last.ckpt, or the one before it and a
+            # redo, is the consistent state.
             print("[kdfplus] SIGTERM at an epoch's end: no new checkpoint; the rerun resumes from the last one",
                   file=sys.stderr, flush=True)
             return

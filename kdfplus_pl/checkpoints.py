@@ -119,6 +119,13 @@ def resume_checkpoint(ckpt_dir: Path) -> Path | None:
     return None
 
 
+def is_epochs_last_batch(trainer, batch_idx: int) -> bool:
+    """Whether ``batch_idx`` is its epoch's last: a checkpoint taken after it misses the epoch-end hooks
+    and resumes drifting (DomainCheckpoint says why). The step checkpoint, the requeue checkpoint and
+    the SIGTERM checkpoint all skip it; the epoch-end ``last.ckpt`` holds that state."""
+    return batch_idx + 1 >= trainer.num_training_batches
+
+
 class DomainCheckpoint(ModelCheckpoint):
     """``last.ckpt`` every n training steps and at each epoch end, never on an epoch's last batch.
 
@@ -129,6 +136,6 @@ class DomainCheckpoint(ModelCheckpoint):
     """
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        if batch_idx + 1 >= trainer.num_training_batches:
+        if is_epochs_last_batch(trainer, batch_idx):
             return
         super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)

@@ -31,7 +31,6 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from kdfplus_pl.callbacks import BatchExpansion, CheckpointOnSigterm, FaultPoints, MemoryUpdate
-from kdfplus_pl.requeue import RequeueOnWarning, requeue_active, requeue_on_warning
 from kdfplus_pl.checkpoints import AtomicCheckpointIO, DomainCheckpoint, load_checked, resume_checkpoint, save_checked
 from kdfplus_pl.config import domain_configs, is_joint, protocol_steps, validate_config
 from kdfplus_pl.data.datamodule import DomainDataModule
@@ -46,6 +45,7 @@ from kdfplus_pl.loggers import finish_loggers, log_config, log_recall_matrix
 from kdfplus_pl.metrics import multi_session_recall, single_session_recall
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, write_results_json
+from kdfplus_pl.requeue import RequeueOnWarning, requeue_active, requeue_on_warning
 from kdfplus_pl.run_guard import RunLock, check_config_unchanged, check_writable, checkpoint_bytes
 from kdfplus_pl.utils import atomic_write_text, process_rank
 
@@ -142,7 +142,8 @@ def instantiate_backbone(cfg: DictConfig) -> torch.nn.Module:
 
 
 def check_buildable(cfg: DictConfig) -> None:
-    """The method and the backbone build from ``cfg``: a typo fails here, before hours of data preparation.
+    """The method and the backbone build from ``cfg``, and this machine has what it asks for
+    (check_environment): a typo fails here, before hours of data preparation.
 
     The backbone is built on the meta device (no memory, no weights, no RNG state that matters: the run
     seeds itself right before building the real one).

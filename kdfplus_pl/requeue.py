@@ -33,6 +33,7 @@ from typing import Iterator
 
 import lightning as L
 
+from kdfplus_pl.checkpoints import is_epochs_last_batch
 from kdfplus_pl.utils import process_rank
 
 
@@ -114,13 +115,15 @@ class RequeueOnWarning(L.Callback):
             self._requeue("during training (after the epoch-end checkpoint)")
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        if batch_idx + 1 >= trainer.num_training_batches or not self._requested(trainer):
+        if is_epochs_last_batch(trainer, batch_idx) or not self._requested(trainer):
             return
         trainer.save_checkpoint(Path(trainer.default_root_dir) / "hpc_ckpt_requeue.ckpt")
         self._requeue("during training (checkpoint hpc_ckpt_requeue.ckpt written)")
 
     def on_fit_end(self, trainer, pl_module) -> None:
-        self.teardown(trainer, pl_module, "fit")
+        # Out of training first: a warning from here on requeues at once instead of raising a flag
+        # that no batch hook would read.
+        _Warning.in_fit = False
         if _Warning.requested:  # the warning came on the last batch of the last epoch
             self._requeue("at the end of training (after the last checkpoint)")
 
