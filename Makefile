@@ -40,7 +40,7 @@ demo: setup  ## run the main job: KDF+ on the 4-step synthetic protocol (about 1
 	WANDB_MODE=$${WANDB_MODE:-disabled} $(BIN)/kdfplus-train experiment=demo method=$(METHOD)
 
 test: setup  ## run the test suite
-	WANDB_MODE=disabled $(BIN)/pytest --durations=15
+	WANDB_MODE=disabled $(BIN)/pytest -n auto --maxprocesses=4 --durations=15
 
 bench: setup  ## print training throughput, neighbour-search and backbone ratios
 	$(BIN)/python benchmarks/throughput.py

@@ -13,6 +13,27 @@ from shared_data import SHARED, skipped_real_samples
 
 os.environ.setdefault("WANDB_MODE", "disabled")
 
+
+def _share_the_cores_between_workers() -> None:
+    """Under pytest-xdist (``make test`` runs ``-n auto``), give each worker its share of the cores.
+
+    torch's default is one thread per core in every process: two workers on two cores would then run four
+    spinning OpenMP threads, which made a run about six times slower here (README, Tests). The variables
+    also reach the CLI subprocesses the tests start.
+    """
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers <= 1:
+        return
+    share = str(max(1, len(os.sched_getaffinity(0)) // workers))
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, share)
+    import torch
+
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
+_share_the_cores_between_workers()
+
 TINY = [
     "data.preset=tiny",
     "data.preprocess.num_points=256",

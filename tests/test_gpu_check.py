@@ -24,7 +24,11 @@ def test_gpu_check_runs_without_hydra_optuna_or_wandb():
                           timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout
-    assert "engine torch: forward on cpu vs CPU reference, largest relative difference 0.00e+00" in out
+    # The reference runs on one thread, the check on all of them: GEMM blocking may then round differently
+    # (2.96e-08 on this AMD EPYC, 0 on the machines of earlier sessions), so "the same" means float32 rounding.
+    forward = [l for l in out.splitlines() if l.startswith("engine torch: forward on cpu vs CPU reference")]
+    assert len(forward) == 1, out
+    assert float(forward[0].rsplit(" ", 1)[1]) < 1e-6, forward[0]
     kdf = {l.split(":")[1].split(", ", 1)[1]: l for l in out.splitlines() if "KDF+ on MinkLoc3D" in l}
     # CPU bf16 builds a oneDNN kernel per new sparse shape (minutes here): the CPU test runs fp32 only, the
     # variants are checked below and MinkLoc3D under bf16 autocast in test_backbones.
