@@ -18,13 +18,14 @@ def _share_the_cores_between_workers() -> None:
     """Under pytest-xdist (``make test`` runs ``-n auto``), give each worker its share of the cores.
 
     torch's default is one thread per core in every process: two workers on two cores would then run four
-    spinning OpenMP threads, which made a run about six times slower here (README, Tests). The variables
-    also reach the CLI subprocesses the tests start.
+    spinning OpenMP threads (session 12 saw one test take 907 s instead of 144 s that way; README). The
+    variables also reach the CLI subprocesses the tests start.
     """
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     if workers <= 1:
         return
-    share = str(max(1, len(os.sched_getaffinity(0)) // workers))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)  # macOS
+    share = str(max(1, cores // workers))
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, share)
     import torch
