@@ -559,6 +559,25 @@ def peak_memory_mb() -> dict[str, float]:
             "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / kb}
 
 
+def machine_info() -> dict[str, Any]:
+    """What the numbers depend on beyond code, seed and data: another CPU or torch thread count rounds
+    float32 differently and training follows another trajectory (docs/choices.md). This is the machine that
+    wrote results.json; a resumed run may have trained its earlier steps elsewhere."""
+    import platform
+
+    import torch
+
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        pass
+    return {"cpu": cpu or platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads(),
+            "torch": torch.__version__, "python": platform.python_version(),
+            "cuda_device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+
+
 def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_start: float) -> dict[str, Any]:
     """results.json over the completed steps, plots and the printed table."""
     names, T = state.names, len(state.names)
@@ -580,7 +599,7 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
                "untrained_recall_at_1": state.untrained, "wall_time_s": time.perf_counter() - t_start,
                "completed_steps": k, "protocol_domains": names, "train_steps": state.step_offset,
                "recall_at_1_per_group": state.per_group, "nonfinite_steps_skipped": state.nonfinite_steps,
-               **peak_memory_mb()},
+               "machine": machine_info(), **peak_memory_mb()},
     )
     heatmap = plot_recall_heatmap(names[:k], R, run_dir / "recall_matrix.png",
                                   title=f"{method} / {cfg.backbone.name}: Recall@1")

@@ -43,6 +43,11 @@ def test_results_json(full_run):
 
     ceiling = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # this process's peak so far, MB
     assert 50 < res["peak_rss_mb"] <= ceiling + 1  # the run's peak memory, in MB
+    import torch
+
+    # The machine the numbers came from: another CPU or thread count trains on another trajectory.
+    assert res["machine"]["torch_threads"] == torch.get_num_threads()
+    assert res["machine"]["torch"] == torch.__version__ and res["machine"]["cpu"]
     from pathlib import Path
 
     png = Path(summary["run_dir"]) / "recall_matrix.png"
