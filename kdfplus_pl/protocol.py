@@ -562,7 +562,8 @@ def peak_memory_mb() -> dict[str, float]:
 def machine_info() -> dict[str, Any]:
     """What the numbers depend on beyond code, seed and data: another CPU or torch thread count rounds
     float32 differently and training follows another trajectory (docs/choices.md). This is the machine that
-    wrote results.json; a resumed run may have trained its earlier steps elsewhere."""
+    wrote results.json; a resumed run may have trained its earlier steps elsewhere. ``cuda_device`` names
+    the first GPU present, used or not: the saved config's ``trainer.accelerator`` says which ran."""
     import platform
 
     import torch
