@@ -202,3 +202,28 @@ def test_a_failed_requeue_is_reported_and_never_raises(monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "`scontrol requeue 4242` failed (FileNotFoundError" in err
     assert "no numeric SLURM job id" in err and err.count("rerun the same command to resume") == 2
+
+
+@pytest.mark.parametrize("method", ["kdf_plus", "ccl"])  # experience replay of pairs, CCL's replay of single clouds
+def test_sigterm_mid_epoch_with_a_replay_memory_resumes_to_the_same_numbers(compose_cfg, tiny_stores, data_root,
+                                                                            tmp_path, method):
+    """Steps 9-16 are domain 2's, the first with a memory: step 10 stops it mid-epoch, with the memory
+    loader beside the current one. The memory batches follow the current sampler's restored plan, so the
+    rerun ends on the same numbers, and Lightning has no cause to warn that a loader is not resumable."""
+    from kdfplus_pl.protocol import run
+
+    common = [*COMMON, f"data.root={data_root}", f"method={method}", "method.memory.num_pairs=16"]
+    ref = run(compose_cfg(*common, f"output.root={tmp_path / 'ref'}"))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_")}
+    env["WANDB_MODE"] = "disabled"
+    cmd = [str(Path(sys.executable).with_name("kdfplus-train")), *common, f"output.root={tmp_path / 'run'}"]
+    first = subprocess.run(cmd, env={**env, "KDFPLUS_FAULT": "train_step:10:TERM"}, capture_output=True, text=True,
+                           timeout=300)
+    assert first.returncode == 143, first.stdout[-2000:] + first.stderr[-2000:]
+    (run_dir,) = (tmp_path / "run").glob(f"{method}-*")
+    assert [p.parent.name for p in (run_dir / "domains").glob("*/hpc_ckpt_sigterm.ckpt")] == ["1_dcc_like"]
+    second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
+    assert "not resumable" not in second.stdout + second.stderr
+    res = json.loads((run_dir / "results.json").read_text())
+    assert res["recall_at_1"] == ref["recall_at_1"]

@@ -189,14 +189,14 @@ class DomainDataModule(L.LightningDataModule):
             return current
         from lightning.pytorch.utilities import CombinedLoader
 
-        from kdfplus_pl.data.memory_data import MemoryBatchSampler, MemorySampleBatchSampler
+        from kdfplus_pl.data.memory_data import MemoryBatchSampler, MemoryLoader, MemorySampleBatchSampler
 
         seed = self.seed * 1000 + self.domain_id
         if self.replay == "sample_er":  # CCL: individual memory clouds
             mem_sampler = MemorySampleBatchSampler(self.sampler, len(self.memory), seed=seed)
         else:  # er, and MICL's pairs_er_mix: a memory batch of pairs
             mem_sampler = MemoryBatchSampler(self.sampler, len(self.memory) // 2, seed=seed)
-        memory = DataLoader(
+        memory = MemoryLoader(
             self.memory,
             batch_sampler=mem_sampler,
             collate_fn=_identity,

@@ -29,7 +29,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, Sampler
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from kdfplus_pl.data.datamodule import PairDataset, gather_by_part
 from kdfplus_pl.data.sampler import PairBatchSampler
@@ -95,6 +95,21 @@ class MemoryBatchSampler(Sampler[list[int]]):
             g = self.current.global_index(k)
             pairs = np.random.default_rng([self.seed, epoch, g]).choice(self.num_pairs, size=n, replace=False)
             yield np.stack([2 * pairs, 2 * pairs + 1], 1).reshape(-1).tolist()
+
+
+class MemoryLoader(DataLoader):
+    """The memory's DataLoader; it resumes mid-epoch with the current loader, so its own state is empty.
+
+    Its batch sampler keeps no position: it reads the current sampler's plan, which the current
+    loader's checkpointed state restores. The empty ``state_dict``/``load_state_dict`` tell Lightning
+    so; without them it warns on every mid-epoch resume that the loader "is not resumable".
+    """
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
 
 
 class MemorySampleBatchSampler(MemoryBatchSampler):
