@@ -21,7 +21,9 @@ from pathlib import Path
 from typing import Any
 
 KEEP = ("domains", "recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "method", "backbone",
-        "seed", "untrained_recall_at_1", "wall_time_s", "peak_rss_mb")
+        "seed", "untrained_recall_at_1", "wall_time_s", "peak_rss_mb",
+        # Another CPU or thread count trains on another trajectory (docs/choices.md): a kept run says which.
+        "machine")
 # What the tables and figures read from every run; a file without them is refused by name.
 REQUIRED = ("domains", "recall_at_1", "method", "backbone", "seed")  # mR@1 and F may be null (one step)
 

@@ -19,10 +19,12 @@ def test_table_mean_and_std_over_seeds():
 
 def test_collect_writes_trimmed_copies(tmp_path, capsys):
     src = tmp_path / "results.json"
-    src.write_text(json.dumps(_result("kdf", 2, 45.0, 4.0)))
+    machine = {"cpu": "AMD EPYC", "torch_threads": 1, "torch": "2.13.0+cpu", "python": "3.11.7", "cuda_device": None}
+    src.write_text(json.dumps({**_result("kdf", 2, 45.0, 4.0), "machine": machine}))
     main([str(src), "--collect", str(tmp_path / "kept")])
     kept = json.loads((tmp_path / "kept" / "kdf-pnv-seed2.json").read_text())
     assert "config" not in kept and kept["settings"]["epochs"] == 8 and kept["mean_recall_at_1"] == 45.0
+    assert kept["machine"] == machine  # which CPU and thread count trained it
     assert "| kdf | pnv | 1 | 45.00 |" in capsys.readouterr().out
 
 
