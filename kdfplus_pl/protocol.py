@@ -470,6 +470,8 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
         resume_from = state.resume_found.pop(t)
     else:
         resume_from = resume_checkpoint(ckpt_dir)
+    if resume_from:  # inside the domain: say from where, as the protocol says after which step
+        print(f"[kdfplus] resuming '{names[t]}' from {resume_from}", flush=True)
     trainer.fit(module, datamodule=dm, ckpt_path=str(resume_from) if resume_from else None)
     if trainer.interrupted:
         raise KeyboardInterrupt("training interrupted; rerun the same command to resume")

@@ -224,6 +224,7 @@ def test_sigterm_mid_epoch_with_a_replay_memory_resumes_to_the_same_numbers(comp
     assert [p.parent.name for p in (run_dir / "domains").glob("*/hpc_ckpt_sigterm.ckpt")] == ["1_dcc_like"]
     second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-2000:]
+    assert f"resuming 'dcc_like' from {run_dir / 'domains' / '1_dcc_like' / 'hpc_ckpt_sigterm.ckpt'}" in second.stdout
     assert "not resumable" not in second.stdout + second.stderr
     res = json.loads((run_dir / "results.json").read_text())
     assert res["recall_at_1"] == ref["recall_at_1"]
