@@ -14,7 +14,8 @@ RESULT_METHODS   ?= finetune lwf ewc incloud ccl micl kdf kdf_plus incloud_plus 
 RESULT_SEEDS     ?= 0 1 2
 # The columns of Table II at the results scale (512 points): MinkLoc3D and CASSPR on 0.08 voxels
 # (docs/backbones.md). CASSPR-small is the slow one (16-28 min a run here on one thread, a few times the
-# other two; docs/results.md has the wall times); `make results RESULT_BACKBONES="pointnetvlad_small minkloc3d_small"` skips it.
+# other two; docs/results.md has the wall times);
+# `make results RESULT_BACKBONES="pointnetvlad_small minkloc3d_small"` skips it.
 RESULT_BACKBONES ?= pointnetvlad_small minkloc3d_small casspr_small
 RESULT_ABLATIONS ?= kdf_plus_random_sampling kdf_plus_no_rehearsal kdf_plus_mix kdf_plus_max_replacement
 # Table V's backbone: MinkLoc3D as in the paper, at the results scale; docs/results.md has it on both
