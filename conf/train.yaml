@@ -29,6 +29,10 @@ data:
     remove_ground: true
     ground_distance: 0.2
     ransac_iterations: 250
+  validation:                               # places held out of each domain's training region (docs/datasets.md)
+    fraction: 0.1                           # share of the training clouds; 0: no validation split
+    regions: 1                              # each region costs a ring of train_negative around it
+    seed: 0
 
 loss:
   margin: 0.2                               # batch-hard triplet margin (InCloud, MinkLoc3D)
@@ -47,6 +51,7 @@ batch:
   threshold: 0.7                            # grow when < 70% of an epoch's triplets are active (InCloud code)
 
 eval:
+  split: both                               # val | test | both: what is scored after each step (sweeps read val)
   batch_size: 256
   all_domains: false                        # true: also evaluate domains not seen yet (forward transfer)
   untrained: true                           # score the initial network on every domain first (a floor)

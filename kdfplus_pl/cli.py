@@ -80,8 +80,9 @@ def _prepare(cfg: DictConfig):
     for d in domains:
         store = prepare_domain(d, cfg.data)
         c = store.manifest["counts"]
-        print(f"{store.name}: {store.root}  train={c['train']} test={c['eval_queries']} "
+        print(f"{store.name}: {store.root}  train={c['train']} val={c['val']} test={c['eval_queries']} "
               f"(evaluation clouds {c['eval']}, {store.evaluation['kind']} over {store.evaluation['groups']}; "
+              f"validation: {c['val']} clouds held out of {c['training_region']}, ring {c['val_ring']}; "
               f"runs {c['runs']}, clouds {c['clouds']})")
 
 

@@ -65,6 +65,9 @@ def validate_config(cfg: DictConfig) -> None:
                f"takes no continual-learning method: use method=finetune (got method={cfg.method.name}).")
         _check(stop is None, "protocol.stop_after does not apply to protocol.mode=joint (one training stage).")
     _check(cfg.eval.batch_size >= 1, f"eval.batch_size={cfg.eval.batch_size} must be >= 1.")
+    split = cfg.eval.get("split", "both")
+    _check(split in ("val", "test", "both"), f"eval.split={split!r} is unknown: use 'both' (the default: the "
+           "validation split and the test sets), 'val' (what sweeps and in-run choices read) or 'test'.")
     every = cfg.get("log_every_n_steps")
     _check(isinstance(every, int) and every >= 1, f"log_every_n_steps={every!r} must be an integer >= 1 (the "
            "training steps between two logged rows; 10 by default).")

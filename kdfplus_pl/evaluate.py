@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import Any
 
 from omegaconf import DictConfig
 
@@ -10,10 +11,10 @@ from kdfplus_pl.checkpoints import load_checked
 from kdfplus_pl.config import domain_configs
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.errors import DataError
-from kdfplus_pl.protocol import build_module, evaluate_domain, resolve_run_dir
+from kdfplus_pl.protocol import build_module, eval_splits, evaluate_domain, resolve_run_dir
 
 
-def evaluate_run(cfg: DictConfig) -> dict[str, dict[str, float]]:
+def evaluate_run(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     run_dir = resolve_run_dir(cfg)
     progress = run_dir / "progress.json"
     if not progress.exists():
@@ -34,11 +35,19 @@ def evaluate_run(cfg: DictConfig) -> dict[str, dict[str, float]]:
                         f"the run's overrides; it sets the file aside and redoes step {step + 1}.") from exc
     module = build_module(cfg)
     module.load_state_dict(state["module"])
-    scores = {}
+    scores: dict[str, dict[str, Any]] = {}
     for d in domain_configs(cfg):
         store = prepare_domain(d, cfg.data)
-        scores[store.name] = evaluate_domain(module, store, cfg.eval.batch_size, progress=True)
-        print(f"{store.name}: R@1={scores[store.name]['recall_at_1']:.2f} R@1%={scores[store.name]['recall_at_1pct']:.2f}")
+        for split in eval_splits(cfg):
+            if split == "val" and not store.has_validation:
+                continue
+            res = evaluate_domain(module, store, cfg.eval.batch_size, progress=True, split=split)
+            # The test figures at the domain's top level, as before; the validation split's under "val".
+            if split == "test":
+                scores.setdefault(store.name, {}).update(res)
+            else:
+                scores.setdefault(store.name, {})["val"] = res
+            print(f"{store.name} ({split}): R@1={res['recall_at_1']:.2f} R@1%={res['recall_at_1pct']:.2f}")
     out = run_dir / f"eval_step_{step}.json"
     out.write_text(json.dumps(scores, indent=2))
     print(f"written {out}")

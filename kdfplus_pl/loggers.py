@@ -148,17 +148,23 @@ def log_config(loggers, config: dict) -> None:
         lg.log_hyperparams(config)
 
 
-def log_recall_matrix(loggers, domains, R, heatmap_png=None, summary: dict | None = None) -> None:
-    """The recall matrix as a table (and its heatmap as an image) where the backend has them."""
+def log_recall_matrix(loggers, domains, R, heatmap_png=None, summary: dict | None = None, prefix: str = "") -> None:
+    """The recall matrix as a table (and its heatmap as an image) where the backend has them.
+
+    ``prefix`` ("val/") names the validation split's; the summary's numbers go to the run summary,
+    a nested block's (results.json's ``val``) as ``val/<key>``."""
     for lg in loggers:
         if not _is_wandb(lg):
             continue
         rows = [[f"after step {l + 1}: {domains[l]}", *[None if v is None else float(v) for v in row]] for l, row in enumerate(R)]
-        lg.log_table(key="recall_matrix", columns=["step", *domains], data=rows)
+        lg.log_table(key=f"{prefix}recall_matrix", columns=["step", *domains], data=rows)
         if heatmap_png is not None:
-            lg.log_image(key="recall_matrix_heatmap", images=[str(heatmap_png)])
+            lg.log_image(key=f"{prefix}recall_matrix_heatmap", images=[str(heatmap_png)])
         if summary:
-            lg.experiment.summary.update({k: v for k, v in summary.items() if isinstance(v, (int, float))})
+            flat = {k: v for k, v in summary.items() if isinstance(v, (int, float))}
+            if isinstance(summary.get("val"), dict):
+                flat.update({f"val/{k}": v for k, v in summary["val"].items() if isinstance(v, (int, float))})
+            lg.experiment.summary.update(flat)
 
 
 def finish_loggers(loggers, status: str) -> None:

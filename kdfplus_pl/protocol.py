@@ -44,7 +44,7 @@ from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.loggers import finish_loggers, log_config, log_recall_matrix
 from kdfplus_pl.metrics import multi_session_recall, single_session_recall
 from kdfplus_pl.module import ContinualLPRModule
-from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, write_results_json
+from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, recall_summary, write_results_json
 from kdfplus_pl.requeue import RequeueOnWarning, requeue_active, requeue_on_warning
 from kdfplus_pl.run_guard import RunLock, check_config_unchanged, check_writable, checkpoint_bytes
 from kdfplus_pl.utils import atomic_write_text, process_rank
@@ -98,14 +98,14 @@ def resolve_run_dir(cfg: DictConfig) -> Path:
     return Path(str(cfg.output.root)).expanduser() / run_id(cfg)
 
 
-def domain_recall(emb, store: DomainStore) -> dict[str, Any]:
-    """Score one domain's evaluation embeddings by its protocol (the store manifest's ``evaluation``).
+def domain_recall(emb, store: DomainStore, split: str = "test") -> dict[str, Any]:
+    """Score one domain's test (or validation) embeddings by its protocol (the manifest's ``evaluation``).
 
     Each evaluation set (group) is scored on its own; the domain's Recall@1 and Recall@1% are the
     unweighted means over the groups (In-house's three regions, MulRan's sequences 02 and 03), as
     the CL-LPR evaluators average their files. ``per_group`` keeps each set's Recall@1.
     """
-    ev, spec, thr = store.eval_arrays(), store.evaluation, store.thresholds.test
+    ev, spec, thr = store.eval_arrays(split), store.split(split).spec, store.thresholds.test
     per_group: dict[str, dict[str, float]] = {}
     for g, name in enumerate(spec["groups"]):
         m = ev["group"] == g
@@ -123,11 +123,14 @@ def domain_recall(emb, store: DomainStore) -> dict[str, Any]:
     }
 
 
-def evaluate_domain(module: ContinualLPRModule, store: DomainStore, batch_size: int, progress: bool) -> dict[str, Any]:
-    """Recall@1 / Recall@1% of one domain under its own evaluation protocol (see :func:`domain_recall`)."""
+def evaluate_domain(module: ContinualLPRModule, store: DomainStore, batch_size: int, progress: bool,
+                    split: str = "test") -> dict[str, Any]:
+    """Recall@1 / Recall@1% of one domain's test set or validation split under its own evaluation
+    protocol (see :func:`domain_recall`)."""
     dm = DomainDataModule(store, 0, eval_batch_size=batch_size)
-    emb = module.embed(dm.eval_dataloader(), progress=progress, desc=f"evaluating {store.name}")
-    return domain_recall(emb, store)
+    desc = f"evaluating {store.name}" + (" (validation)" if split == "val" else "")
+    emb = module.embed(dm.eval_dataloader(split), progress=progress, desc=desc)
+    return domain_recall(emb, store, split)
 
 
 def instantiate_backbone(cfg: DictConfig) -> torch.nn.Module:
@@ -283,20 +286,46 @@ def requeue_plugins() -> dict[str, Any]:
     return {}
 
 
+def eval_splits(cfg: DictConfig) -> tuple[str, ...]:
+    """What is scored after each step (``eval.split``): the test sets, the validation split, or both."""
+    return {"both": ("test", "val"), "test": ("test",), "val": ("val",)}[str(cfg.eval.get("split", "both"))]
+
+
+@dataclass
+class Scores:
+    """One split's figures over the protocol (test sets or validation split)."""
+
+    R: list[list[float | None]]  # Recall@1, row = after step, column = domain
+    R1pct: list[list[float | None]]  # Recall@1%
+    untrained: list[float | None] | None = None  # the initial network's Recall@1 per domain
+    # Recall@1 of each set of domains that have several (In-house's regions, MulRan's sequences):
+    # {step: {domain: {set: R@1}}}
+    per_group: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+
+    @classmethod
+    def empty(cls, T: int) -> "Scores":
+        return cls(R=[[None] * T for _ in range(T)], R1pct=[[None] * T for _ in range(T)])
+
+    def record(self, t: int, e: int, name: str, res: dict[str, Any]) -> None:
+        self.R[t][e] = float(res["recall_at_1"])
+        self.R1pct[t][e] = float(res["recall_at_1pct"])
+        if len(res["per_group"]) > 1:
+            self.per_group.setdefault(str(t), {})[name] = res["per_group"]
+
+    def evaluated(self) -> bool:
+        return any(v is not None for row in self.R for v in row) or bool(self.untrained)
+
+
 @dataclass
 class _State:
     """Everything a protocol run carries from one domain to the next (and into its checkpoint)."""
 
     names: list[str]
-    R: list[list[float | None]]
-    R1pct: list[list[float | None]]
+    test: Scores
+    val: Scores
     done: int = -1
     step_offset: int = 0
     batch_history: dict[str, list[int]] = field(default_factory=dict)
-    untrained: list[float] | None = None
-    # Recall@1 of each evaluation set of domains that have several (In-house's regions, MulRan's
-    # sequences): {step: {domain: {set: R@1}}}
-    per_group: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
     nonfinite_steps: int = 0  # training steps skipped for a NaN / infinite loss
     # The checkpoint a resume found for the interrupted domain (checked once: reading and hashing a
     # large checkpoint takes about a second); not saved.
@@ -308,12 +337,14 @@ class _State:
             "module": module.student_state_dict(),
             "memory": buffer.state_dict() if buffer is not None else None,
             "parts": [p.state_dict() for p in module.parts],
-            "recall_at_1": self.R,
-            "recall_at_1pct": self.R1pct,
+            "recall_at_1": self.test.R,
+            "recall_at_1pct": self.test.R1pct,
             "step_offset": self.step_offset,
             "batch_history": self.batch_history,
-            "untrained_recall_at_1": self.untrained,
-            "per_group": self.per_group,
+            "untrained_recall_at_1": self.test.untrained,
+            "per_group": self.test.per_group,
+            "val": {"recall_at_1": self.val.R, "recall_at_1pct": self.val.R1pct,
+                    "untrained_recall_at_1": self.val.untrained, "per_group": self.val.per_group},
             "nonfinite_steps": self.nonfinite_steps,
         }
 
@@ -324,19 +355,23 @@ class _State:
         for part, s in zip(module.parts, ckpt["parts"]):
             part.load_state_dict(s)
         self.done = int(ckpt["step"])
-        self.R, self.R1pct = ckpt["recall_at_1"], ckpt["recall_at_1pct"]
         self.step_offset = int(ckpt["step_offset"])
         self.batch_history = ckpt.get("batch_history", {})
-        self.untrained = ckpt.get("untrained_recall_at_1")
-        self.per_group = ckpt.get("per_group", {})
         self.nonfinite_steps = int(ckpt.get("nonfinite_steps", 0))
+        val = ckpt.get("val") or {}
+        for scores, saved in ((self.test, ckpt), (self.val, val)):
+            if "recall_at_1" in saved:
+                scores.R, scores.R1pct = saved["recall_at_1"], saved["recall_at_1pct"]
+            scores.untrained = saved.get("untrained_recall_at_1")
+            scores.per_group = saved.get("per_group", {})
 
 
-def run(cfg: DictConfig, on_step: Callable[[int, list], None] | None = None) -> dict[str, Any]:
+def run(cfg: DictConfig, on_step: Callable[[int, dict[str, list]], None] | None = None) -> dict[str, Any]:
     """Run (or resume) the whole protocol; returns the summary written to results.json.
 
-    ``on_step(t, R)`` is called after each domain's evaluation (a sweep reports intermediate values
-    there and may raise to prune the run).
+    ``on_step(t, {"test": R, "val": R_val})`` is called after each domain's evaluation with both
+    recall matrices (``None`` where not evaluated); a sweep reports the validation figures there and
+    may raise to prune the run.
     """
     t_start = time.perf_counter()
     validate_config(cfg)
@@ -372,21 +407,26 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
         print(f"[kdfplus] preparing domain '{d['name']}'", flush=True)
         stores.append(prepare_domain(d, cfg.data))
     _check_memory_fits(cfg, stores)
+    _check_validation(cfg, stores)
 
     # The initial weights come from the seed alone, whatever ran before in this process.
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = build_module(cfg)
     check_writable(run_dir, checkpoint_bytes(sum(p.numel() for p in module.parameters()), module.method.needs_teacher, T))
     buffer = MemoryBuffer(module.method.num_pairs) if module.method.uses_memory else None
-    state = _State(names=names, R=[[None] * T for _ in range(T)], R1pct=[[None] * T for _ in range(T)])
+    state = _State(names=names, test=Scores.empty(T), val=Scores.empty(T))
     completed, ckpt = _restore_point(run_dir)
     if completed >= 0:
         state.restore(ckpt, module, buffer)
         print(f"[kdfplus] resuming after step {completed + 1}/{T} ({names[completed]}) from {run_dir}", flush=True)
     elif cfg.eval.untrained:
         # The initial network's scores: the floor that training must lift (docs/choices.md).
-        state.untrained = [float(evaluate_domain(module, st, cfg.eval.batch_size, progress_bar)["recall_at_1"]) for st in stores]
-        print("[kdfplus] untrained R@1: " + ", ".join(f"{n}={u:.1f}" for n, u in zip(names, state.untrained)), flush=True)
+        for split in eval_splits(cfg):
+            scores = getattr(state, split)
+            scores.untrained = [float(evaluate_domain(module, st, cfg.eval.batch_size, progress_bar, split)["recall_at_1"])
+                                if split == "test" or st.has_validation else None for st in stores]
+            print(f"[kdfplus] untrained R@1 ({_SPLIT_LABEL[split]}): " + ", ".join(
+                f"{n}={_num(u)}" for n, u in zip(names, scores.untrained)), flush=True)
 
     loggers = _make_loggers(cfg, run_dir, _log_resume_point(state, run_dir, completed)) if writer else []
     module.protocol_loggers = loggers
@@ -395,9 +435,11 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
         # Joint training (the upper bound) is one stage on every domain's clouds at once.
         for t in range(state.done + 1, protocol_steps(cfg)):
             _train_domain(cfg, t, state, stores, module, buffer, run_dir, progress_bar)
-            log_recall_matrix(loggers, names, state.R)
+            log_recall_matrix(loggers, names, state.test.R)
+            if state.val.evaluated():
+                log_recall_matrix(loggers, names, state.val.R, prefix="val/")
             if on_step is not None:
-                on_step(t, state.R)
+                on_step(t, {"test": state.test.R, "val": state.val.R})
         summary = _finish(cfg, state, run_dir, loggers, t_start) if writer else {"run_dir": str(run_dir)}
     except BaseException:
         finish_loggers(loggers, "failed")
@@ -485,27 +527,33 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     for part in module.parts:
         part.on_domain_end(module, trainer, t)
     eval_domains = range(T) if cfg.eval.all_domains or joint else range(t + 1)
+    splits = eval_splits(cfg)
     for e in eval_domains:
-        res = evaluate_domain(module, stores[e], cfg.eval.batch_size, progress_bar)
-        state.R[t][e] = float(res["recall_at_1"])
-        state.R1pct[t][e] = float(res["recall_at_1pct"])
-        if len(res["per_group"]) > 1:
-            state.per_group.setdefault(str(t), {})[names[e]] = res["per_group"]
-            print(f"[kdfplus]   {names[e]}: " + ", ".join(f"{g}={v:.1f}" for g, v in res["per_group"].items()),
-                  flush=True)
+        for split in splits:
+            if split == "val" and not stores[e].has_validation:
+                continue  # eval.split=both on a store prepared without one (validation.fraction=0)
+            res = evaluate_domain(module, stores[e], cfg.eval.batch_size, progress_bar, split)
+            getattr(state, split).record(t, e, names[e], res)
+            if len(res["per_group"]) > 1:
+                print(f"[kdfplus]   {names[e]} ({_SPLIT_LABEL[split]}): " +
+                      ", ".join(f"{g}={v:.1f}" for g, v in res["per_group"].items()), flush=True)
     if joint:
         # The joint model stands for every step of the protocol: each row of R is its scores, so
         # mR@1 (the last row's mean) is its mean Recall@1 and Forgetting is 0 by construction.
-        state.R = [list(state.R[0]) for _ in range(T)]
-        state.R1pct = [list(state.R1pct[0]) for _ in range(T)]
+        for scores in (state.test, state.val):
+            scores.R = [list(scores.R[0]) for _ in range(T)]
+            scores.R1pct = [list(scores.R1pct[0]) for _ in range(T)]
         t = T - 1
     state.batch_history[names[t]] = expansion.history
     if not trainer.fast_dev_run:
-        row = {f"recall_at_1/{names[e]}": state.R[t][e] for e in eval_domains}
+        row = {f"recall_at_1/{names[e]}": state.test.R[t][e] for e in eval_domains if state.test.R[t][e] is not None}
+        row.update({f"val/recall_at_1/{names[e]}": state.val.R[t][e] for e in eval_domains
+                    if state.val.R[t][e] is not None})
         for lg in module.protocol_loggers:
             lg.log_metrics({"step": float(t + 1), **row}, step=state.step_offset)
             lg.save()
-    print(f"[kdfplus] after step {t + 1}: " + ", ".join(f"{names[e]} R@1={state.R[t][e]:.1f}" for e in eval_domains)
+    print(f"[kdfplus] after step {t + 1}: " + ", ".join(_step_line(names[e], state.test.R[t][e], state.val.R[t][e])
+                                                      for e in eval_domains)
           + f"  ({time.perf_counter() - t_dom:.0f} s)", flush=True)
     if buffer is not None:
         MemoryUpdate(method, buffer, cfg.seed).on_domain_end(trainer, module, dm, t)
@@ -521,6 +569,31 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
                 prune_domain_checkpoints(run_dir / "domains" / f"{k}_{names[k]}")
     if trainer.world_size > 1:
         trainer.strategy.barrier("protocol step saved")  # no rank starts the next step before the file is there
+
+
+_SPLIT_LABEL = {"test": "test", "val": "validation"}
+
+
+def _num(v: float | None) -> str:
+    return "—" if v is None else f"{v:.1f}"
+
+
+def _step_line(name: str, test: float | None, val: float | None) -> str:
+    """``oxford R@1=80.1 (val 78.4)``: the test figure, and the validation one beside it."""
+    parts = [f"R@1={_num(test)}"] if test is not None else []
+    if val is not None:
+        parts.append(f"(val {_num(val)})" if parts else f"val R@1={_num(val)}")
+    return f"{name} " + " ".join(parts)
+
+
+def _check_validation(cfg: DictConfig, stores: list[DomainStore]) -> None:
+    """eval.split=val needs every domain's validation split; say which store lacks one before training."""
+    if "val" in eval_splits(cfg) and "test" not in eval_splits(cfg):
+        missing = [st.name for st in stores if not st.has_validation]
+        if missing:
+            raise ConfigError(f"eval.split=val, but the domain(s) {missing} have no validation split (prepared with "
+                              "validation.fraction=0). Fix: data.validation.fraction=0.1 (the default), or "
+                              "eval.split=test.")
 
 
 def prune_domain_checkpoints(ckpt_dir: Path) -> None:
@@ -582,33 +655,57 @@ def machine_info() -> dict[str, Any]:
 
 
 def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_start: float) -> dict[str, Any]:
-    """results.json over the completed steps, plots and the printed table."""
+    """results.json over the completed steps (test figures at the top level, the validation split's in
+    its ``val`` block), plots and the printed tables."""
     names, T = state.names, len(state.names)
     k = state.done + 1
     # The joint upper bound is its own row in the tables ("Joint" in the paper's), not fine-tuning.
     method = "joint" if is_joint(cfg) else cfg.method.name
     # A run stopped early (protocol.stop_after) reports the protocol of its first k domains.
-    R = [row[:k] for row in state.R[:k]]
+    def first_k(M: list[list[float | None]]) -> list[list[float | None]]:
+        return [row[:k] for row in M[:k]]
+
+    def first(v: list | None) -> list | None:
+        return None if v is None else v[:k]
+
+    R, R_val = first_k(state.test.R), first_k(state.val.R)
+    val = None
+    if state.val.evaluated():
+        val = {**recall_summary(names[:k], R_val, first_k(state.val.R1pct)),
+               "untrained_recall_at_1": first(state.val.untrained), "recall_at_1_per_group": state.val.per_group}
     results = write_results_json(
         run_dir / "results.json",
         domains=names[:k],
         recall_at_1=R,
-        recall_at_1pct=[row[:k] for row in state.R1pct[:k]],
+        recall_at_1pct=first_k(state.test.R1pct),
         method=method,
         backbone=cfg.backbone.name,
         seed=int(cfg.seed),
         config=OmegaConf.to_container(cfg, resolve=True),
-        extra={"batch_size_history": state.batch_history, "run_dir": str(run_dir),
-               "untrained_recall_at_1": state.untrained, "wall_time_s": time.perf_counter() - t_start,
+        extra={"val": val, "eval_split": str(cfg.eval.get("split", "both")),
+               "batch_size_history": state.batch_history, "run_dir": str(run_dir),
+               "untrained_recall_at_1": first(state.test.untrained), "wall_time_s": time.perf_counter() - t_start,
                "completed_steps": k, "protocol_domains": names, "train_steps": state.step_offset,
-               "recall_at_1_per_group": state.per_group, "nonfinite_steps_skipped": state.nonfinite_steps,
+               "recall_at_1_per_group": state.test.per_group, "nonfinite_steps_skipped": state.nonfinite_steps,
                "machine": machine_info(), **peak_memory_mb()},
     )
-    heatmap = plot_recall_heatmap(names[:k], R, run_dir / "recall_matrix.png",
-                                  title=f"{method} / {cfg.backbone.name}: Recall@1")
-    plot_curves(names[:k], R, run_dir / "curves.png")
-    log_recall_matrix(loggers, names[:k], R, heatmap_png=heatmap, summary=results)
-    print(format_recall_table(names[:k], R), flush=True)
+    tested = state.test.evaluated()
+    heatmap = None
+    if tested:
+        heatmap = plot_recall_heatmap(names[:k], R, run_dir / "recall_matrix.png",
+                                      title=f"{method} / {cfg.backbone.name}: Recall@1, test sets")
+        plot_curves(names[:k], R, run_dir / "curves.png")
+    if val is not None:
+        val_heatmap = plot_recall_heatmap(names[:k], R_val, run_dir / "recall_matrix_val.png",
+                                          title=f"{method} / {cfg.backbone.name}: Recall@1, validation split")
+        log_recall_matrix(loggers, names[:k], R_val, heatmap_png=val_heatmap, prefix="val/")
+        heatmap = heatmap or val_heatmap
+    log_recall_matrix(loggers, names[:k], R, heatmap_png=heatmap if tested else None, summary=results)
+    if tested:
+        print(format_recall_table(names[:k], R, title="test sets (the published protocol)"), flush=True)
+    if val is not None:
+        print(format_recall_table(names[:k], R_val, title="validation split (what settings are chosen on)"),
+              flush=True)
     if k < T:
         print(f"[kdfplus] stopped after step {k}/{T} (protocol.stop_after); rerun without it to continue.", flush=True)
     print(f"[kdfplus] results: {run_dir / 'results.json'}  heatmap: {heatmap}", flush=True)

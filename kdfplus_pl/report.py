@@ -28,7 +28,7 @@ from .metrics import (
     mean_recall_curve,
 )
 
-__all__ = ["write_results_json", "format_recall_table", "plot_recall_heatmap", "plot_curves"]
+__all__ = ["write_results_json", "recall_summary", "format_recall_table", "plot_recall_heatmap", "plot_curves"]
 
 RESULTS_NOTE = "list index i is step i+1 (row) / domain i+1 (column)"
 
@@ -118,6 +118,29 @@ def _atomic_write_text(path: Path, text: str) -> None:
 # --------------------------------------------------------------------------- #
 # results.json
 # --------------------------------------------------------------------------- #
+def recall_summary(domains: Sequence[str], recall_at_1: Any, recall_at_1pct: Any = None) -> dict[str, Any]:
+    """The figures of one recall matrix, as results.json holds them for the test sets (top level) and
+    for the validation split (its ``val`` block): ``recall_at_1`` (and ``recall_at_1pct`` if given),
+    ``mean_recall_at_1``, ``forgetting``, ``forgetting_common`` and the per-step curves. NaN where a
+    partial matrix cannot define a figure (written as ``null``)."""
+    M = _recall_matrix(recall_at_1)
+    _check_domains(domains, M)
+    out: dict[str, Any] = {"recall_at_1": _matrix_to_list(M)}
+    if recall_at_1pct is not None:
+        P = _recall_matrix(recall_at_1pct)
+        if P.shape != M.shape:
+            raise ValueError(f"recall_at_1pct shape {P.shape} differs from recall_at_1 shape {M.shape}")
+        out["recall_at_1pct"] = _matrix_to_list(P)
+    out.update({
+        "mean_recall_at_1": _or_nan(mean_recall_at_1, M),
+        "forgetting": _or_nan(forgetting, M),
+        "forgetting_common": _or_nan(forgetting_common, M),
+        "mean_recall_at_1_curve": mean_recall_curve(M),
+        "forgetting_curve": forgetting_curve(M),
+    })
+    return out
+
+
 def write_results_json(
     path: str | os.PathLike,
     *,
@@ -141,21 +164,9 @@ def write_results_json(
     Metrics that a partial matrix cannot define are ``null``; NaN is never written.
     A matrix of the wrong shape raises ValueError.
     """
-    M = _recall_matrix(recall_at_1)
-    domains = _check_domains(domains, M)
-    result: dict[str, Any] = {"domains": domains, "recall_at_1": _matrix_to_list(M)}
-    if recall_at_1pct is not None:
-        P = _recall_matrix(recall_at_1pct)
-        if P.shape != M.shape:
-            raise ValueError(f"recall_at_1pct shape {P.shape} differs from recall_at_1 shape {M.shape}")
-        result["recall_at_1pct"] = _matrix_to_list(P)
+    result: dict[str, Any] = {"domains": [str(d) for d in domains], **recall_summary(domains, recall_at_1, recall_at_1pct)}
     result.update(
         {
-            "mean_recall_at_1": _or_nan(mean_recall_at_1, M),
-            "forgetting": _or_nan(forgetting, M),
-            "forgetting_common": _or_nan(forgetting_common, M),
-            "mean_recall_at_1_curve": mean_recall_curve(M),
-            "forgetting_curve": forgetting_curve(M),
             "method": method,
             "backbone": backbone,
             "seed": seed,
@@ -187,11 +198,12 @@ def _fmt(v: float, spec: str) -> str:
     return "n/a" if v is None or math.isnan(v) else format(v, spec)
 
 
-def format_recall_table(domains: Sequence[str], R: Any) -> str:
+def format_recall_table(domains: Sequence[str], R: Any, title: str | None = None) -> str:
     """Plain-text recall matrix plus mR@1 and forgetting (paper and common variant).
 
     Rows are "after step k: <domain>" (k 1-based), columns the evaluated domains,
     values with 1 decimal, "—" where not evaluated; "n/a" for undefined summaries.
+    ``title`` (e.g. "test sets", "validation split") goes on a line of its own above.
     """
     M = _recall_matrix(R)
     domains = _check_domains(domains, M)
@@ -200,7 +212,8 @@ def format_recall_table(domains: Sequence[str], R: Any) -> str:
     cells = [["—" if math.isnan(v) else f"{v:.1f}" for v in row] for row in M.tolist()]
     widths = [max(len(d), *(len(row[t]) for row in cells)) for t, d in enumerate(domains)]
 
-    lines = ["  ".join([" " * lw] + [d.rjust(w) for d, w in zip(domains, widths)])]
+    lines = [f"Recall@1 (%), {title}"] if title else []
+    lines.append("  ".join([" " * lw] + [d.rjust(w) for d, w in zip(domains, widths)]))
     for label, row in zip(labels, cells):
         lines.append("  ".join([label.ljust(lw)] + [c.rjust(w) for c, w in zip(row, widths)]))
     lines.append(f"mR@1 = {_fmt(_or_nan(mean_recall_at_1, M), '.2f')}")

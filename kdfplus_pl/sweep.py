@@ -54,10 +54,15 @@ from kdfplus_pl.utils import process_rank
 FINISHED = ("COMPLETE", "PRUNED", "FAIL")
 SPEC_KEYS = ("study_name", "objectives", "directions", "n_trials", "sampler", "pruner", "overrides", "params", "storage")
 # The numeric results of a protocol run (its summary / results.json): report.write_results_json's metrics
-# and protocol._finish's extras. Neither module exposes them as a list, so this is the one place;
-# test_local_sweep_three_trials_kdf_plus checks it against a real run's results.json.
-OBJECTIVE_KEYS = ("mean_recall_at_1", "forgetting", "forgetting_common", "wall_time_s", "train_steps",
-                  "completed_steps", "nonfinite_steps_skipped", "peak_rss_mb", "peak_rss_children_mb")
+# and protocol._finish's extras, ``val.<key>`` for the validation split's block. Neither module exposes
+# them as a list, so this is the one place; test_local_sweep_three_trials_kdf_plus checks it against a
+# real run's results.json.
+TEST_OBJECTIVES = ("mean_recall_at_1", "forgetting", "forgetting_common")  # figures of the test sets
+VAL_OBJECTIVES = tuple(f"val.{k}" for k in TEST_OBJECTIVES)  # the same figures on the validation split
+OBJECTIVE_KEYS = (*VAL_OBJECTIVES, *TEST_OBJECTIVES, "wall_time_s", "train_steps", "completed_steps",
+                  "nonfinite_steps_skipped", "peak_rss_mb", "peak_rss_children_mb")
+# The one way to rank trials on test figures; the study records that it was given.
+TUNE_ON_TEST_FLAG = "--tune-on-test-sets"
 DIRECTIONS = ("maximize", "minimize")
 
 
@@ -168,7 +173,7 @@ def load_spec(name: str, sweeps_dir: str | Path | None = None) -> dict[str, Any]
     if not isinstance(spec["study_name"], str) or not spec["study_name"]:
         raise ConfigError(f"{path}: study_name={spec['study_name']!r} must be a non-empty string.")
     spec["path"] = str(path)  # for the messages of later errors
-    objectives = spec.get("objectives") or ["mean_recall_at_1"]
+    objectives = spec.get("objectives") or ["val.mean_recall_at_1"]
     directions = spec.get("directions") or ["maximize"] * (len(objectives) if isinstance(objectives, list) else 1)
     _check_goals(path, objectives, directions)
     spec["objectives"], spec["directions"] = objectives, directions
@@ -345,6 +350,24 @@ def _trial_overrides(spec, params: dict[str, Any], number: int, overrides: list[
             f"output.run_dir={run_dir}", f"+sweep.study={spec['study_name']}", f"+sweep.trial={number}"]
 
 
+def result_value(results: dict[str, Any], key: str) -> Any:
+    """``results[key]``, with ``val.<key>`` read from the validation split's block (None where absent)."""
+    if key.startswith("val."):
+        return (results.get("val") or {}).get(key[4:])
+    return results.get(key)
+
+
+def tunes_on_test(spec: dict[str, Any]) -> list[str]:
+    """The spec's objectives that are test-set figures."""
+    return [o for o in spec["objectives"] if o in TEST_OBJECTIVES]
+
+
+def pruning_split(spec: dict[str, Any]) -> str:
+    """Which recall matrix the pruner reads: the validation split's, unless the objective is a test
+    figure (allowed only with --tune-on-test-sets), so that pruning and ranking read the same split."""
+    return "test" if tunes_on_test(spec) else "val"
+
+
 def run_trial(spec, params: dict[str, Any], number: int, overrides: list[str], root: Path, trial=None) -> list[float]:
     """One protocol run for a trial; returns the objectives read from its results.json."""
     import optuna
@@ -354,18 +377,19 @@ def run_trial(spec, params: dict[str, Any], number: int, overrides: list[str], r
 
     cfg = _compose(_trial_overrides(spec, params, number, overrides, root))
     last = protocol_steps(cfg) - 1
+    split = pruning_split(spec)
 
-    def report(t: int, R: list) -> None:
+    def report(t: int, scores: dict[str, list]) -> None:
         if trial is None:
             return
-        seen = [v for v in R[t][: t + 1] if v is not None]
+        seen = [v for v in scores[split][t][: t + 1] if v is not None]
         trial.report(sum(seen) / len(seen), step=t)  # mR@1 over the domains seen so far
         # After the last step the run is finished: pruning it then would throw its result away.
         if t < last and trial.should_prune():
             raise optuna.TrialPruned(f"pruned after step {t + 1}")
 
     summary = run(cfg, on_step=report if len(spec["objectives"]) == 1 else None)
-    values = [summary.get(k) for k in spec["objectives"]]
+    values = [result_value(summary, k) for k in spec["objectives"]]
     # A metric the run's matrix cannot define is null in results.json (Forgetting after one domain).
     if any(v is None or math.isnan(v) or math.isinf(v) for v in values):
         raise ValueError(f"objective is not finite: {dict(zip(spec['objectives'], values))}")
@@ -450,7 +474,45 @@ def preflight(spec, overrides: list[str], root: Path):
         check_buildable(cfg)
     except errors as exc:
         raise refuse(exc) from exc
+    _check_reads_validation(spec, cfg)
     return cfg
+
+
+def _check_reads_validation(spec, cfg) -> None:
+    """A study that ranks or prunes on validation figures needs runs that score the validation split."""
+    from kdfplus_pl.config import domain_configs
+
+    ranks_on_val = any(o in VAL_OBJECTIVES for o in spec["objectives"])
+    pruner = (spec.get("pruner") or {}).get("name", "none")
+    prunes_on_val = len(spec["objectives"]) == 1 and pruner != "none" and pruning_split(spec) == "val"
+    if not (ranks_on_val or prunes_on_val):
+        return
+    if str(cfg.eval.get("split", "both")) == "test":
+        raise ConfigError(f"{spec['path']}: the study reads the validation split ({spec['objectives']}, and its pruner), "
+                          "but the trials' config has eval.split=test. Fix: eval.split=both (the default) or val.")
+    data_fraction = (cfg.data.get("validation") or {}).get("fraction", 0.1)
+    off = [d["name"] for d in domain_configs(cfg)
+           if float((d.get("validation") or {}).get("fraction", data_fraction)) == 0.0]
+    if off:
+        raise ConfigError(f"{spec['path']}: the study reads the validation split, but the domain(s) {off} are prepared "
+                          "without one (validation.fraction=0). Fix: data.validation.fraction=0.1 (the default).")
+
+
+def _allow_test_objective(spec, study, tune_on_test: bool) -> None:
+    """Refuse a study that ranks trials on test figures, unless the flag says so; the study records it."""
+    bad = tunes_on_test(spec)
+    if not bad:
+        return
+    if not tune_on_test:
+        raise ConfigError(
+            f"{spec['path']}: objectives {bad} are test-set figures: ranking (and pruning) trials on them tunes the "
+            "settings on the test sets, and the best trial's test figures then overstate what the settings do on "
+            f"new data. Fix: use {[f'val.{o}' for o in bad]} (the validation split, held-out places of each "
+            f"training region). To rank on test figures anyway, pass {TUNE_ON_TEST_FLAG}; the study records it.")
+    print(f"[kdfplus-sweep] WARNING: {TUNE_ON_TEST_FLAG}: this study ranks trials on the TEST sets ({bad}); its best "
+          "trials' test figures are not an unbiased estimate. Recorded in the study as user attribute "
+          "'tuned_on_test_sets'.", file=sys.stderr, flush=True)
+    study.set_user_attr("tuned_on_test_sets", True)
 
 
 def _tell(study, trial, outcome: str, values=None, state=None) -> bool:
@@ -496,15 +558,20 @@ def _budget_spent(study, n_trials: int) -> bool:
 
 
 def worker(spec, storage, root: Path, overrides: list[str], n_trials: int, max_trials: int | None = None,
-           max_failures: int = 3) -> int:
-    """Ask → run → tell until the study holds ``n_trials`` trials; returns how many this worker ran."""
+           max_failures: int = 3, tune_on_test: bool = False) -> int:
+    """Ask → run → tell until the study holds ``n_trials`` trials; returns how many this worker ran.
+
+    A spec whose objective is a test figure is refused unless ``tune_on_test`` (``--tune-on-test-sets``)."""
     import optuna
     from optuna.trial import TrialState
 
     if max_failures < 1:
         raise ConfigError(f"--max-failures {max_failures} must be >= 1.")
+    if tunes_on_test(spec) and not tune_on_test:
+        _allow_test_objective(spec, None, False)  # refuses before anything is created
     preflight(spec, overrides, root)
     study = open_study(spec, storage)
+    _allow_test_objective(spec, study, tune_on_test)
     wdir = root / "workers" / worker_id()
     record = wdir / "current_trial.json"
     ran, failures = 0, 0
@@ -580,10 +647,18 @@ def summary(spec, storage, root: Path, storage_arg: str | None) -> dict[str, Any
     complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
     counts = {s.name: len(study.get_trials(deepcopy=False, states=(s,))) for s in TrialState}
     print(f"study {spec['study_name']}: " + ", ".join(f"{k.lower()}={v}" for k, v in counts.items() if v))
-    out = {"counts": counts, "best": []}
+    tuned_on_test = bool(study.user_attrs.get("tuned_on_test_sets"))
+    if tuned_on_test:
+        print(f"  WARNING: this study ranked its trials on the test sets ({TUNE_ON_TEST_FLAG} was given): the test "
+              "figures below are not an unbiased estimate.")
+    out: dict[str, Any] = {"counts": counts, "best": [], "tuned_on_test_sets": tuned_on_test}
     for t in study.best_trials if complete else []:
+        test = _test_figures(t.user_attrs.get("run_dir"))
         print(f"  trial {t.number}: {dict(zip(spec['objectives'], t.values))}  params {t.params}")
-        out["best"].append({"number": t.number, "values": t.values, "params": t.params})
+        if test is not None:
+            print("    its test figures (read from its results.json, not used for ranking): " +
+                  ", ".join(f"{k}={'n/a' if v is None else f'{v:.2f}'}" for k, v in test.items()))
+        out["best"].append({"number": t.number, "values": t.values, "params": t.params, "test": test})
     plots = root / "plots"
     plots.mkdir(parents=True, exist_ok=True)
     figures = []
@@ -606,6 +681,18 @@ def summary(spec, storage, root: Path, storage_arg: str | None) -> dict[str, Any
     return out
 
 
+def _test_figures(run_dir: str | None) -> dict[str, float | None] | None:
+    """A finished trial's test figures (mR@1, Forgetting), read from its results.json; None if it has none."""
+    path = Path(run_dir) / "results.json" if run_dir else None
+    if path is None or not path.is_file():
+        return None
+    try:
+        results = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return {k: results.get(k) for k in TEST_OBJECTIVES[:2]}
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="kdfplus-sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("command", choices=["worker", "reap", "summary"])
@@ -617,6 +704,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--max-failures", type=int, default=3,
                     help="worker: stop after this many trials in a row failed (default 3)")
     ap.add_argument("--grace", type=float, default=900.0, help="reap: heartbeat age in seconds (default 900)")
+    ap.add_argument(TUNE_ON_TEST_FLAG, dest="tune_on_test", action="store_true",
+                    help="worker: allow objectives that are test-set figures (mean_recall_at_1, forgetting, ...). "
+                         "This tunes the settings on the test sets; the study records that it was given")
     args, overrides = ap.parse_known_args(argv)
     os.environ.setdefault("WANDB_MODE", "offline")
     try:
@@ -628,7 +718,7 @@ def main(argv: list[str] | None = None) -> None:
             # SLURM's warning signal between trials (ask, tell) requeues the job too (kdfplus_pl/requeue.py).
             with requeue_on_warning():
                 worker(spec, storage, root, overrides, args.n_trials or spec.get("n_trials", 20), args.max_trials,
-                       args.max_failures)
+                       args.max_failures, args.tune_on_test)
         elif args.command == "reap":
             print(f"reaped trials: {reap(spec, storage, root, args.grace)}")
         else:

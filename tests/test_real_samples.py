@@ -40,8 +40,10 @@ def kitti_sample_domain(exclusion_s: float = 0.05) -> dict:
 
 
 def test_real_kitti_store(tmp_path):
-    a = prepare_domain(kitti_sample_domain(), {"root": str(tmp_path / "a"), "preprocess": {"num_points": 4096}})
-    b = prepare_domain(kitti_sample_domain(), {"root": str(tmp_path / "b"), "preprocess": {"num_points": 4096}})
+    a = prepare_domain(kitti_sample_domain(), {"root": str(tmp_path / "a"), "preprocess": {"num_points": 4096},
+                                                 "validation": {"fraction": 0}})
+    b = prepare_domain(kitti_sample_domain(), {"root": str(tmp_path / "b"), "preprocess": {"num_points": 4096},
+                                                 "validation": {"fraction": 0}})
     clouds = np.asarray(a.clouds)
     assert clouds.shape == (4, 4096, 3) and np.abs(clouds).max() == pytest.approx(1.0)
     assert np.array_equal(clouds, np.asarray(b.clouds))  # deterministic

@@ -29,8 +29,11 @@ def _domain(compose_cfg, name: str, **source) -> dict:
     return d
 
 
-def _prepare(d: dict, root, points: int = POINTS):
-    return prepare_domain(d, {"root": str(root), "preprocess": {"num_points": points}})
+def _prepare(d: dict, root, points: int = POINTS, validation: float = 0.0):
+    """Prepare ``d``; these miniatures test the published split, so by default without a validation split
+    (tests/test_validation.py carves one from larger miniatures of every layout)."""
+    return prepare_domain(d, {"root": str(root), "preprocess": {"num_points": points},
+                              "validation": {"fraction": validation}})
 
 
 # ------------------------------------------------------------------ brute-force evaluators
@@ -369,7 +372,9 @@ def test_prepare_cli_one_domain(tmp_path):
            "data.preprocess.num_points=64", f"hydra.run.dir={tmp_path / 'hydra'}"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "dcc: " in out.stdout and "train=40 test=80" in out.stdout and "single_session over ['02', '03']" in out.stdout
+    # 40 frames of sequence 01 train; the default validation split holds 4 of them (10%) out, plus its ring
+    assert "dcc: " in out.stdout and "val=4 test=80" in out.stdout and "single_session over ['02', '03']" in out.stdout
+    assert "4 clouds held out of 40" in out.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)  # reused: no scan is read again
     assert again.returncode == 0 and "preparing DCC" not in again.stdout + again.stderr
     bad = subprocess.run([*cmd[:2], f"data_root={tmp_path / 'missing'}", *cmd[3:]], capture_output=True, text=True,

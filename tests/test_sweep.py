@@ -3,6 +3,7 @@ mistakes, failures in a row, one device per trial."""
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -20,7 +21,7 @@ from kdfplus_pl.errors import ConfigError
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
 
-def _spec(tmp_path, params, overrides, name="t", directions=("maximize",), objectives=("mean_recall_at_1",)):
+def _spec(tmp_path, params, overrides, name="t", directions=("maximize",), objectives=("val.mean_recall_at_1",)):
     path = tmp_path / f"{name}.yaml"
     path.write_text(yaml.safe_dump({"study_name": name, "objectives": list(objectives), "directions": list(directions),
                                     "sampler": {"name": "random", "seed": 0}, "overrides": overrides, "params": params}))
@@ -62,14 +63,24 @@ def test_local_sweep_three_trials_kdf_plus(tmp_path, data_root, tiny_stores):
         assert 0.0 <= t.params["method.rehearsal.margin"] <= 0.4
         assert 0.1 <= t.params["method.loss_head.lr_scale"] <= 2.0
         res = json.loads((Path(t.user_attrs["run_dir"]) / "results.json").read_text())
-        assert t.value == pytest.approx(res["mean_recall_at_1"])
+        # Ranked on the validation split, which is not the test figure
+        assert t.value == pytest.approx(res["val"]["mean_recall_at_1"]) and res["val"]["recall_at_1"][0][0] is not None
+        # The pruner's values are the validation split's mR@1 over the domains seen so far.
+        steps = study._storage.get_trial(t._trial_id).intermediate_values
+        assert steps[0] == pytest.approx(res["val"]["recall_at_1"][0][0])
         assert res["config"]["method"]["rehearsal"]["weight"] == pytest.approx(t.params["method.rehearsal.weight"])
         assert res["config"]["sweep"] == {"study": "t", "trial": t.number}
         # The objectives a spec may name are exactly a run's numeric results (the seed is a setting).
         numeric = {k for k, v in res.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        numeric |= {f"val.{k}" for k, v in res["val"].items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         assert numeric - {"seed"} == set(sweep.OBJECTIVE_KEYS)
     out = sweep.summary(spec, storage, tmp_path / "sweep", None)
     assert out["best"] and all(Path(p).exists() for p in out["plots"])
+    # The summary shows each best trial's test figures beside its validation objective, read from its run.
+    best = out["best"][0]
+    res = json.loads((Path(study.trials[best["number"]].user_attrs["run_dir"]) / "results.json").read_text())
+    assert best["test"] == {"mean_recall_at_1": res["mean_recall_at_1"], "forgetting": res["forgetting"]}
+    assert best["values"] == [pytest.approx(res["val"]["mean_recall_at_1"])] and not out["tuned_on_test_sets"]
 
 
 def _worker_cmd(path, tmp_path, data_root, *extra):
@@ -172,8 +183,9 @@ def test_single_objective_trials_are_pruned_on_per_domain_values(tmp_path, monke
         study.tell(t, value)
 
     def fake_run(cfg, on_step=None):
-        on_step(0, [[10.0, None], [None, None]])  # a poor first domain
-        return {"mean_recall_at_1": 10.0}
+        # A poor first domain on the validation split; the test figure is good and must not count.
+        on_step(0, {"val": [[10.0, None], [None, None]], "test": [[95.0, None], [None, None]]})
+        return {"val": {"mean_recall_at_1": 10.0}, "mean_recall_at_1": 95.0}
 
     monkeypatch.setattr(protocol, "run", fake_run)
     trial = study.ask(spec["space"])
@@ -323,9 +335,9 @@ def test_the_last_step_is_reported_but_never_pruned(tmp_path, monkeypatch):
 
     def fake_run(cfg, on_step=None):
         # Poor values throughout (the median pruner compares the best one so far): step 1 is pruned unless last.
-        on_step(0, [[10.0, None, None, None], [None] * 4, [None] * 4, [None] * 4])
-        on_step(1, [[10.0, None, None, None], [10.0, 10.0, None, None], [None] * 4, [None] * 4])
-        return {"mean_recall_at_1": 10.0}
+        on_step(0, {"val": [[10.0, None, None, None], [None] * 4, [None] * 4, [None] * 4], "test": None})
+        on_step(1, {"val": [[10.0, None, None, None], [10.0, 10.0, None, None], [None] * 4, [None] * 4], "test": None})
+        return {"val": {"mean_recall_at_1": 10.0}}
 
     monkeypatch.setattr(protocol, "run", fake_run)
     trial = study.ask(spec["space"])
@@ -400,3 +412,33 @@ def test_integer_intervals(tmp_path):
     cfg = sweep._compose(sweep._trial_overrides(spec, trial.params, trial.number, [], tmp_path / "s"))
     assert cfg.method.memory.num_pairs == trial.params["method.memory.num_pairs"]
     assert isinstance(trial.params["method.memory.num_pairs"], int)
+
+
+# ----------------------------------------------------------------- the test sets are never tuned on by default
+def test_a_study_ranking_on_a_test_figure_refuses_without_the_flag(tmp_path, monkeypatch, capsys):
+    spec, storage, root = _simple(tmp_path, objectives=("mean_recall_at_1",))
+    monkeypatch.setattr(sweep, "run_trial", lambda *a, **k: [50.0])
+    with pytest.raises(ConfigError, match=r"test-set figures.*val\.mean_recall_at_1.*--tune-on-test-sets"):
+        sweep.worker(spec, storage, root, [], n_trials=1)
+    assert optuna.get_all_study_names(storage) == []  # refused before the study exists
+    # The CLI says the same with exit code 2
+    with pytest.raises(SystemExit) as exc:
+        sweep.main(["worker", spec["path"], "--root", str(root), "--n-trials", "1"])
+    assert exc.value.code == 2 and "--tune-on-test-sets" in capsys.readouterr().err
+    # With the flag the study runs, records that it was given, and its summary says so.
+    assert sweep.worker(spec, storage, root, [], n_trials=1, tune_on_test=True) == 1
+    study = sweep.open_study(spec, storage)
+    assert study.user_attrs["tuned_on_test_sets"] is True
+    assert "WARNING" in capsys.readouterr().err
+    assert sweep.summary(spec, storage, root, None)["tuned_on_test_sets"] is True
+    assert "ranked its trials on the test sets" in capsys.readouterr().out
+
+
+def test_a_test_objective_prunes_on_test_and_a_val_study_needs_the_validation_split(tmp_path):
+    spec, _, root = _simple(tmp_path, objectives=("mean_recall_at_1",))
+    assert sweep.pruning_split(spec) == "test"
+    spec, _, root = _simple(tmp_path)
+    assert sweep.pruning_split(spec) == "val"
+    for override, says in (("eval.split=test", "eval.split=test"), ("data.validation.fraction=0", "validation.fraction=0")):
+        with pytest.raises(ConfigError, match=re.escape(says)):
+            sweep.preflight(spec, [override], root)

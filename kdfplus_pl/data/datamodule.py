@@ -73,17 +73,18 @@ class PairDataset(Dataset):
 
 
 class EvalDataset(Dataset):
-    """Evaluation clouds of one domain (databases of every run), in eval order."""
+    """The clouds of one domain's test set (databases of every run) or validation split, in their order."""
 
-    def __init__(self, store: DomainStore):
+    def __init__(self, store: DomainStore, split: str = "test"):
         self.store = store
+        self.idx = store.split(split).idx
 
     def __len__(self) -> int:
-        return len(self.store.eval_idx)
+        return len(self.idx)
 
     def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
         local = np.asarray(indices, dtype=np.int64)
-        rows = self.store.eval_idx[local]
+        rows = self.idx[local]
         return {"clouds": torch.from_numpy(np.ascontiguousarray(self.store.clouds[rows])), "index": torch.from_numpy(local)}
 
 
@@ -210,8 +211,12 @@ class DomainDataModule(L.LightningDataModule):
         return DataLoader(PairDataset(self.store, self.domain_id), batch_size=self.eval_batch_size, shuffle=False,
                           collate_fn=_identity, num_workers=self.num_workers)
 
-    def eval_dataloader(self) -> DataLoader:
+    def eval_dataloader(self, split: str = "test") -> DataLoader:
+        """The test set's clouds (``split="test"``) or the validation split's (``"val"``), in order.
+
+        A choice made at this domain's boundary (the continual setting) may read its ``"val"`` loader
+        and the memory; the test loaders only score."""
         return DataLoader(
-            EvalDataset(self.store), batch_size=self.eval_batch_size, shuffle=False,
+            EvalDataset(self.store, split), batch_size=self.eval_batch_size, shuffle=False,
             collate_fn=_identity, num_workers=self.num_workers,
         )

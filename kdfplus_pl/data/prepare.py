@@ -20,6 +20,7 @@ from filelock import FileLock, Timeout
 from kdfplus_pl.data.preprocess import PreprocessConfig
 from kdfplus_pl.data.sources import make_source
 from kdfplus_pl.data.store import DomainStore, Thresholds, load_or_none
+from kdfplus_pl.data.validation import ValidationSpec
 from kdfplus_pl.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
@@ -70,7 +71,10 @@ def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
         ) from exc
     thresholds.validate(f"domain '{name}'")
     pre = preprocess_config(data_cfg.get("preprocess", {}), domain_cfg.get("preprocess"), source.max_range)
-    description = {"source": source.describe(), "preprocess": vars(pre), "thresholds": vars(thresholds), "name": name}
+    validation = ValidationSpec.from_config(data_cfg.get("validation"), domain_cfg.get("validation"),
+                                            f"domain '{name}'")
+    description = {"source": source.describe(), "preprocess": vars(pre), "thresholds": vars(thresholds), "name": name,
+                   "validation": validation.describe()}
     fingerprint = hashlib.sha256(json.dumps(description, sort_keys=True, default=str).encode()).hexdigest()
     root_dir = Path(str(data_cfg.get("root", "data_cache"))).expanduser()
     root = root_dir / f"{name}-{fingerprint[:12]}"
@@ -102,14 +106,15 @@ def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
         if store is not None:
             log.info("domain '%s': reusing store %s, built by another process", name, root)
             return store
-        store = _build(root, name, source, pre, thresholds, fingerprint)
+        store = _build(root, name, source, pre, thresholds, fingerprint, validation)
     finally:
         lock.release()
     check_counts(store, domain_cfg.get("expected_counts"))
     return store
 
 
-def _build(root: Path, name: str, source, pre: PreprocessConfig, thresholds: Thresholds, fingerprint: str) -> DomainStore:
+def _build(root: Path, name: str, source, pre: PreprocessConfig, thresholds: Thresholds, fingerprint: str,
+           validation: ValidationSpec) -> DomainStore:
     t0 = time.perf_counter()
     work_dir = root.with_name(root.name + ".partial")  # finished chunks: a killed preparation resumes from them
     arrays = source.build(pre, work_dir=work_dir)
@@ -120,6 +125,7 @@ def _build(root: Path, name: str, source, pre: PreprocessConfig, thresholds: Thr
         source=source.describe(),
         preprocess=vars(pre),
         fingerprint=fingerprint,
+        validation=validation,
         **arrays,
     )
     shutil.rmtree(work_dir, ignore_errors=True)
@@ -131,13 +137,14 @@ def check_counts(store: DomainStore, expected: Mapping | None, tolerance: float 
     """Warn when a store's train / test counts differ from the expected ones (the paper's Table III)
     by more than ``tolerance``; a wrong test region, sequence or 90 s rule shows at once.
 
-    "test" counts the evaluation queries (multi-session) or the evaluation frames (single-session,
-    where every frame past the first 90 s may query). Returns the warnings.
+    "train" counts the training region before the validation split is carved out of it (the paper's
+    training set); "test" counts the evaluation queries (multi-session) or the evaluation frames
+    (single-session, where every frame past the first 90 s may query). Returns the warnings.
     """
     if not expected:
         return []
     c = store.manifest["counts"]
-    have = {"train": c["train"], "test": c["eval_queries"]}
+    have = {"train": c["training_region"], "test": c["eval_queries"]}
     out = []
     for key, want in dict(expected).items():
         if key not in have:

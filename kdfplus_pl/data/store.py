@@ -14,6 +14,9 @@ ends in this one format, so nothing downstream knows where a domain came from:
 ``eval_idx.npy``       indices of the evaluation clouds (databases of every run)
 ``eval_query.npy``     (len(eval_idx),) bool: the evaluation cloud is also a query
 ``eval_group.npy``     (len(eval_idx),) int32: which evaluation set the cloud belongs to
+``val_idx.npy``        indices of the validation clouds (held-out places of the training region)
+``val_query.npy``      (len(val_idx),) bool: the validation cloud is also a query
+``val_group.npy``      (len(val_idx),) int32: which validation set the cloud belongs to
 ``manifest.json``      source, thresholds, counts, preprocessing, evaluation protocol, sha256s, version
 =====================  ==========================================================
 
@@ -23,6 +26,12 @@ query's true matches within ``thresholds.test``) or ``single_session`` (MulRan,
 KITTI: revisits within one sequence, database older than ``exclusion_s``).
 A domain's Recall@1 is the mean over its groups (In-house: business,
 residential, university; MulRan: sequences 02 and 03).
+
+The manifest's ``validation`` describes the validation split the same way
+(:mod:`kdfplus_pl.data.validation`): places carved out of the training region,
+a ring of ``thresholds.train_negative`` around them that is neither, scored
+by the same protocol as the test sets. ``split("test")`` and ``split("val")``
+give either set to the evaluation.
 
 Only safe formats are written (``.npy`` without pickles, JSON). A store is
 written into a temporary folder and renamed into place, so a killed
@@ -42,9 +51,10 @@ from typing import Any
 import numpy as np
 
 from kdfplus_pl.data.tuples import Csr, build_tuples
+from kdfplus_pl.data.validation import ValidationSpec, carve_validation
 from kdfplus_pl.errors import DataError
 
-FORMAT_VERSION = 2  # 2: evaluation groups and the single-session protocol
+FORMAT_VERSION = 3  # 2: evaluation groups and the single-session protocol; 3: the validation split
 ARRAYS = (
     "clouds",
     "positions",
@@ -58,8 +68,12 @@ ARRAYS = (
     "eval_idx",
     "eval_query",
     "eval_group",
+    "val_idx",
+    "val_query",
+    "val_group",
 )
 EVAL_KINDS = ("multi_session", "single_session")
+SPLITS = ("test", "val")
 
 
 @dataclass(frozen=True)
@@ -90,6 +104,17 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+@dataclass(frozen=True)
+class EvalSet:
+    """One scored set of a domain, test or validation: its clouds, queries, groups and protocol."""
+
+    split: str
+    idx: np.ndarray  # indices into the store's clouds
+    query: np.ndarray  # (len(idx),) bool
+    group: np.ndarray  # (len(idx),) int32
+    spec: dict[str, Any]  # {"kind", "groups", "exclusion_s" (single-session)}
+
+
 @dataclass
 class DomainStore:
     root: Path
@@ -104,6 +129,9 @@ class DomainStore:
     eval_idx: np.ndarray
     eval_query: np.ndarray
     eval_group: np.ndarray
+    val_idx: np.ndarray
+    val_query: np.ndarray
+    val_group: np.ndarray
 
     @property
     def name(self) -> str:
@@ -117,6 +145,23 @@ class DomainStore:
     def evaluation(self) -> dict[str, Any]:
         """{"kind": multi_session | single_session, "groups": [names], "exclusion_s": seconds (single)}."""
         return self.manifest["evaluation"]
+
+    @property
+    def has_validation(self) -> bool:
+        return len(self.val_idx) > 0
+
+    def split(self, name: str) -> EvalSet:
+        """The test set (``"test"``, the published protocol) or the validation split (``"val"``)."""
+        if name == "test":
+            return EvalSet("test", self.eval_idx, self.eval_query, self.eval_group, self.evaluation)
+        if name == "val":
+            if not self.has_validation:
+                raise DataError(f"domain '{self.name}' ({self.root}) has no validation split: it was prepared with "
+                                "validation.fraction=0. Fix: prepare it with data.validation.fraction > 0 (default "
+                                "0.1), or use eval.split=test.")
+            spec = {k: v for k, v in self.manifest["validation"].items() if k in ("kind", "groups", "exclusion_s")}
+            return EvalSet("val", self.val_idx, self.val_query, self.val_group, spec)
+        raise ValueError(f"split {name!r} is not one of {SPLITS}")
 
     @property
     def num_points(self) -> int:
@@ -141,11 +186,14 @@ class DomainStore:
         fingerprint: str,
         eval_group: np.ndarray | None = None,
         evaluation: dict[str, Any] | None = None,
+        validation: ValidationSpec | None = None,
     ) -> "DomainStore":
         """Build tuples, validate, and write the store atomically. Returns the opened store.
 
         ``eval_group`` (one int per cloud; default 0) names each evaluation cloud's set,
-        ``evaluation`` the protocol (default: one multi-session set named "all").
+        ``evaluation`` the protocol (default: one multi-session set named "all"). ``validation``
+        carves the validation split out of ``train_mask`` (:mod:`kdfplus_pl.data.validation`);
+        None or a fraction of 0 writes a store without one.
         """
         root = Path(root)
         thresholds.validate(f"domain '{name}'")
@@ -157,7 +205,12 @@ class DomainStore:
         evaluation.setdefault("groups", ["all"])
         clouds = np.ascontiguousarray(clouds, dtype=np.float32)
         n = len(clouds)
+        validation = validation or ValidationSpec(fraction=0.0)
+        split = carve_validation(positions, np.asarray(runs), timestamps, np.asarray(train_mask, bool), thresholds,
+                                 evaluation, validation, f"domain '{name}'")
+        train_mask = split.train_mask
         train_idx = np.flatnonzero(train_mask).astype(np.int64)
+        val_idx = np.flatnonzero(split.val_mask).astype(np.int64)
         eval_idx = np.flatnonzero(eval_mask).astype(np.int64)
         positives, non_negatives = build_tuples(positions[train_idx], thresholds.train_positive, thresholds.train_negative)
         arrays = {
@@ -173,6 +226,9 @@ class DomainStore:
             "eval_idx": eval_idx,
             "eval_query": np.asarray(query_mask, bool)[eval_idx],
             "eval_group": (np.zeros(n, np.int32) if eval_group is None else np.asarray(eval_group, np.int32))[eval_idx],
+            "val_idx": val_idx,
+            "val_query": np.ones(len(val_idx), bool),  # every validation cloud queries (its protocol decides which score)
+            "val_group": split.val_group[val_idx],
         }
         if len(arrays["eval_group"]) and not (0 <= arrays["eval_group"].min() and
                                               arrays["eval_group"].max() < len(evaluation["groups"])):
@@ -197,6 +253,7 @@ class DomainStore:
             "preprocess": preprocess,
             "thresholds": vars(thresholds),
             "evaluation": evaluation,
+            "validation": {**split.evaluation, "spec": validation.describe(), **split.info},
             "counts": {
                 "clouds": int(n),
                 "points_per_cloud": int(clouds.shape[1]),
@@ -205,6 +262,9 @@ class DomainStore:
                 "train_with_positives": int((positives.counts() > 0).sum()),
                 "eval": int(len(eval_idx)),
                 "eval_queries": int(arrays["eval_query"].sum()),
+                "val": int(len(val_idx)),
+                "val_ring": int(split.info["ring"]),
+                "training_region": int(split.info["training_region"]),
             },
             "files": files,
         }
@@ -289,6 +349,9 @@ class DomainStore:
             eval_idx=arrays["eval_idx"],
             eval_query=arrays["eval_query"],
             eval_group=arrays["eval_group"],
+            val_idx=arrays["val_idx"],
+            val_query=arrays["val_query"],
+            val_group=arrays["val_group"],
         )
         store.validate()
         return store
@@ -304,41 +367,46 @@ class DomainStore:
                 "triplet can be formed. Fix: check the poses (units, columns), or raise "
                 "thresholds.train_positive."
             )
-        ev = self.evaluation
+        for split in SPLITS if self.has_validation else ("test",):
+            self._validate_set(self.split(split), where)
+
+    def _validate_set(self, es: EvalSet, where: str) -> None:
+        ev = es.spec
         for g, group in enumerate(ev["groups"]):
-            members = self.eval_group == g
-            label = f"{where}, evaluation set '{group}'"
+            members = es.group == g
+            label = f"{where}, {'evaluation' if es.split == 'test' else 'validation'} set '{group}'"
             if not members.any():
                 raise DataError(f"{label} is empty. Fix: check the test runs / sequences of this domain.")
             if ev["kind"] == "multi_session":
-                if len(np.unique(self.runs[self.eval_idx[members]])) < 2 or not self.eval_query[members].any():
+                if len(np.unique(self.runs[es.idx[members]])) < 2 or not es.query[members].any():
                     raise DataError(
                         f"{label}: multi-session evaluation needs at least two runs and some queries (cross-run "
                         "retrieval). Fix: check the test regions and the run folders."
                     )
-                if self.multi_session_truth_count(g) == 0:
+                if self.multi_session_truth_count(g, es.split) == 0:
                     raise DataError(
                         f"{label}: no query has a true match (a cloud of another run within {self.thresholds.test} m), "
                         "so Recall@1 is undefined and the domain's score would be NaN. Fix: check that the runs "
                         "cover the same places and that the poses share one frame (units: metres)."
                     )
-            elif self.eval_truth_count(g) == 0:
+            elif self.eval_truth_count(g, es.split) == 0:
                 raise DataError(
                     f"{label}: no query has a true match (a frame within {self.thresholds.test} m that is more than "
                     f"{ev['exclusion_s']} s older), so Recall@1 is undefined. Fix: check the poses and timestamps "
                     "(units: seconds, metres), or use a sequence that revisits places."
                 )
 
-    def eval_truth_count(self, group: int) -> int:
+    def eval_truth_count(self, group: int, split: str = "test") -> int:
         """Single-session: how many frames of evaluation set ``group`` are revisits (have a true match)."""
         from scipy.spatial import cKDTree
 
-        rows = self.eval_idx[self.eval_group == group]
+        es = self.split(split)
+        rows = es.idx[es.group == group]
         t = np.asarray(self.timestamps[rows], dtype=np.float64)
         order = np.argsort(t, kind="stable")
         t, pos = t[order], np.asarray(self.positions[rows], dtype=np.float64)[order]  # float64 as metrics.py
         # Frame q's database is the prefix [0, size[q)) of frames more than exclusion_s older (metrics.py).
-        size = np.searchsorted(t, t - float(self.evaluation["exclusion_s"]), side="left")
+        size = np.searchsorted(t, t - float(es.spec["exclusion_s"]), side="left")
         # All close pairs at once, as in multi_session_truth_count; in time order a < b, and only the later
         # frame b can have the earlier one in its database (size[a] <= a < b).
         pairs = cKDTree(pos).query_pairs(self.thresholds.test, output_type="ndarray")
@@ -346,12 +414,13 @@ class DomainStore:
         revisit[pairs[pairs[:, 0] < size[pairs[:, 1]], 1]] = True
         return int(revisit.sum())
 
-    def multi_session_truth_count(self, group: int) -> int:
+    def multi_session_truth_count(self, group: int, split: str = "test") -> int:
         """Multi-session: how many queries of evaluation set ``group`` have a true match in another run."""
         from scipy.spatial import cKDTree
 
-        members = self.eval_group == group
-        rows = self.eval_idx[members]
+        es = self.split(split)
+        members = es.group == group
+        rows = es.idx[members]
         pos = np.asarray(self.positions[rows], dtype=np.float64)  # UTM values need float64 (metrics.py)
         runs = self.runs[rows]
         # Every close pair at once (a per-query loop took 3.8 s on an Oxford-sized set, this 0.5 s; it
@@ -359,17 +428,18 @@ class DomainStore:
         pairs = cKDTree(pos).query_pairs(self.thresholds.test, output_type="ndarray")
         matched = np.zeros(len(rows), dtype=bool)
         matched[pairs[runs[pairs[:, 0]] != runs[pairs[:, 1]]].ravel()] = True
-        return int((matched & self.eval_query[members]).sum())
+        return int((matched & es.query[members]).sum())
 
     # ------------------------------------------------------------ eval truth
-    def eval_arrays(self) -> dict[str, np.ndarray]:
-        """Positions, runs, timestamps, query flags and groups of the evaluation clouds, in eval order."""
+    def eval_arrays(self, split: str = "test") -> dict[str, np.ndarray]:
+        """Positions, runs, timestamps, query flags and groups of a split's clouds, in its order."""
+        es = self.split(split)
         return {
-            "positions": self.positions[self.eval_idx],
-            "runs": self.runs[self.eval_idx],
-            "timestamps": self.timestamps[self.eval_idx],
-            "is_query": self.eval_query,
-            "group": self.eval_group,
+            "positions": self.positions[es.idx],
+            "runs": self.runs[es.idx],
+            "timestamps": self.timestamps[es.idx],
+            "is_query": es.query,
+            "group": es.group,
         }
 
 

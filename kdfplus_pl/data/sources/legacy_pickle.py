@@ -185,11 +185,15 @@ class LegacyPickleSource:
     def build(self, preprocess, work_dir: str | Path | None = None) -> dict[str, np.ndarray]:
         files, pos, ts = self._training()
         n_train = len(files)
-        runs = [np.zeros(n_train, np.int32)]
+        db = self._runs("database")
+        # Training clouds keep their run (the folder above the submap folder, as in the benchmark's
+        # paths), numbered after the evaluation runs: the validation split retrieves across them.
+        names = [Path(f.key).parent.parent.name for f in files]
+        ids = {r: k for k, r in enumerate(sorted(set(names)))}
+        runs = [np.asarray([ids[r] for r in names], np.int32) + 1 + len(db)]
         ev_mask, q_mask, group = [np.zeros(n_train, bool)], [np.zeros(n_train, bool)], [np.zeros(n_train, np.int32)]
         pos_l, ts_l = [pos], [ts]
         evaluation: dict[str, Any] = {"kind": "multi_session", "groups": ["all"]}
-        db = self._runs("database")
         queries = self._runs("query") if self.paths["query"] else None
         single = queries is None
         if queries is not None and len(queries) != len(db):

@@ -1,0 +1,185 @@
+"""The validation split: places held out of a domain's training region, scored like its test set.
+
+Every setting this package chooses from data (a sweep's objective and pruner, a fusion weight
+picked at a domain boundary, the benchmark's calibration) reads these clouds, never the test sets.
+The published test regions and queries stay exactly as they are.
+
+The rule (docs/datasets.md, "The validation split"):
+
+* **Regions.** ``regions`` centres are drawn (seeded) among the training clouds that have a true
+  match under the domain's own protocol: a cloud of another run within ``thresholds.test`` for
+  multi-session domains (Oxford, In-house), an older revisit of the same sequence for single-session
+  ones (MulRan, KITTI). Each region takes the training clouds nearest its centre, so the regions hold
+  ``fraction`` of the training clouds (and about that share of the training places).
+* **Ring.** A training cloud within ``thresholds.train_negative`` of any validation cloud is neither
+  training nor validation, as the ring around the test regions is: no validation cloud is a
+  training positive or a non-negative of a training cloud.
+* **Protocol.** Validation is scored as test is: multi-session (every ordered pair of runs, every
+  validation cloud a query) or single-session (revisits within one sequence, database older than
+  ``exclusion_s``; one set per sequence, sequences without a revisit in the regions are not scored).
+
+Clouds outside the training region (test regions, test-only runs or sequences) are never validation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from kdfplus_pl.errors import ConfigError, DataError
+
+
+@dataclass(frozen=True)
+class ValidationSpec:
+    """How a domain's validation split is carved (``data.validation``, per domain ``validation``)."""
+
+    fraction: float = 0.1  # share of the training clouds held out; 0: no validation split
+    regions: int = 1  # held-out regions (each costs a ring of train_negative around it)
+    seed: int = 0
+
+    def validate(self, where: str) -> None:
+        if not (isinstance(self.fraction, (int, float)) and 0.0 <= float(self.fraction) <= 0.5):
+            raise ConfigError(f"{where}: validation.fraction={self.fraction!r} must be within [0, 0.5] (the share of "
+                              "training clouds held out for validation; default 0.1, 0 for no validation split).")
+        if not (isinstance(self.regions, int) and not isinstance(self.regions, bool) and self.regions >= 1):
+            raise ConfigError(f"{where}: validation.regions={self.regions!r} must be an integer >= 1 (default 1).")
+        if not (isinstance(self.seed, int) and not isinstance(self.seed, bool)):
+            raise ConfigError(f"{where}: validation.seed={self.seed!r} must be an integer.")
+
+    @classmethod
+    def from_config(cls, data_validation: Any, domain_validation: Any, where: str) -> "ValidationSpec":
+        """The data-wide settings with a domain's own on top (as preprocessing merges)."""
+        merged = {**dict(data_validation or {}), **dict(domain_validation or {})}
+        try:
+            spec = cls(**merged)
+        except TypeError:
+            raise ConfigError(f"{where}: validation takes {list(cls.__dataclass_fields__)}, got "
+                              f"{sorted(merged)}.") from None
+        spec.validate(where)
+        return spec
+
+    def describe(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class ValidationSplit:
+    """What :func:`carve_validation` returns: the new training mask and the validation set."""
+
+    train_mask: np.ndarray  # (N,) bool: the training clouds left after the regions and their rings
+    val_mask: np.ndarray  # (N,) bool: the scored validation clouds
+    val_group: np.ndarray  # (N,) int32: the validation set of each cloud (0 outside)
+    evaluation: dict[str, Any]  # kind, groups (and exclusion_s), as the store's ``evaluation``
+    info: dict[str, Any]  # centres, radii and counts, for the manifest
+
+
+def matched_clouds(positions: np.ndarray, runs: np.ndarray, timestamps: np.ndarray, kind: str,
+                   threshold: float, exclusion_s: float) -> np.ndarray:
+    """Which clouds have a true match under the protocol ``kind`` among the given clouds.
+
+    multi_session: a cloud of another run within ``threshold``; single_session: a cloud of the same
+    run (sequence) within ``threshold`` that is more than ``exclusion_s`` older (a revisit).
+    """
+    pos = np.asarray(positions, np.float64)
+    pairs = cKDTree(pos).query_pairs(threshold, output_type="ndarray")
+    out = np.zeros(len(pos), bool)
+    if not len(pairs):
+        return out
+    a, b = pairs[:, 0], pairs[:, 1]
+    if kind == "multi_session":
+        cross = runs[a] != runs[b]
+        out[a[cross]] = out[b[cross]] = True
+        return out
+    same = runs[a] == runs[b]
+    a, b = a[same], b[same]
+    t = np.asarray(timestamps, np.float64)
+    later = np.where(t[a] >= t[b], a, b)
+    earlier = np.where(t[a] >= t[b], b, a)
+    out[later[t[earlier] < t[later] - exclusion_s]] = True
+    return out
+
+
+def carve_validation(positions: np.ndarray, runs: np.ndarray, timestamps: np.ndarray, train_mask: np.ndarray,
+                     thresholds, evaluation: dict[str, Any], spec: ValidationSpec, where: str) -> ValidationSplit:
+    """Carve the validation regions out of ``train_mask`` (see the module docstring for the rule)."""
+    n = len(positions)
+    kind = evaluation["kind"]
+    exclusion = float(evaluation.get("exclusion_s", 90.0))
+    val_eval: dict[str, Any] = {"kind": kind, "groups": []}
+    if kind == "single_session":
+        val_eval["exclusion_s"] = exclusion
+    train = np.flatnonzero(train_mask)
+    target = int(round(float(spec.fraction) * len(train)))
+    none = ValidationSplit(np.asarray(train_mask, bool).copy(), np.zeros(n, bool), np.zeros(n, np.int32), val_eval,
+                           {"centres": [], "radii_m": [], "ring": 0, "training_region": int(len(train))})
+    if target == 0:
+        return none
+    pos = np.asarray(positions, np.float64)[train]
+    run = np.asarray(runs)[train]
+    time = np.asarray(timestamps, np.float64)[train]
+    fix = ("Fix: set validation.fraction=0 in this domain's config (or data.validation.fraction=0 for every "
+           "domain; then no setting can be chosen on held-out data), or add runs that revisit the same places.")
+    candidates = matched_clouds(pos, run, time, kind, thresholds.test, exclusion)
+    if not candidates.any():
+        what = ("a cloud of another run" if kind == "multi_session"
+                else f"an older frame of its sequence (> {exclusion} s)")
+        raise DataError(f"{where}: no training cloud has {what} within {thresholds.test} m, so a validation split "
+                        f"cannot be scored by the {kind.replace('_', '-')} protocol. {fix}")
+    rng = np.random.default_rng([spec.seed, 4242])
+    val = np.zeros(len(train), bool)
+    centres, radii = [], []
+    sizes = [target // spec.regions + (r < target % spec.regions) for r in range(spec.regions)]
+    for size in sizes:
+        if val.any():  # a new region starts beyond the rings of the earlier ones
+            far, _ = cKDTree(pos[val]).query(pos, distance_upper_bound=2 * thresholds.train_negative)
+            eligible = candidates & ~np.isfinite(far)
+        else:
+            eligible = candidates
+        if not eligible.any() or size == 0:
+            break
+        c = int(rng.choice(np.flatnonzero(eligible)))
+        free = np.flatnonzero(~val)
+        d = np.linalg.norm(pos[free] - pos[c], axis=1)
+        take = free[np.argsort(d, kind="stable")[:size]]
+        val[take] = True
+        centres.append(pos[c].tolist())
+        radii.append(float(np.linalg.norm(pos[take] - pos[c], axis=1).max()))
+    # The ring: training clouds within the non-negative distance of a validation cloud.
+    dist, _ = cKDTree(pos[val]).query(pos, distance_upper_bound=thresholds.train_negative * (1 + 1e-12))
+    ring = ~val & np.isfinite(dist)
+    scored, groups = _scored_sets(pos, run, time, val, kind, thresholds.test, exclusion)
+    if not groups:
+        raise DataError(f"{where}: the validation region ({int(val.sum())} training clouds around "
+                        f"{np.round(centres, 2).tolist()}) holds no query with a true match. {fix}")
+    out_train = np.zeros(n, bool)
+    out_train[train[~val & ~ring]] = True
+    val_mask = np.zeros(n, bool)
+    val_group = np.zeros(n, np.int32)
+    for g, (_, members) in enumerate(groups):
+        val_mask[train[members]] = True
+        val_group[train[members]] = g
+    val_eval["groups"] = [name for name, _ in groups]
+    info = {"centres": centres, "radii_m": radii, "ring": int(ring.sum()), "training_region": int(len(train)),
+            "unscored": int(val.sum() - scored)}
+    return ValidationSplit(out_train, val_mask, val_group, val_eval, info)
+
+
+def _scored_sets(pos, run, time, val, kind, threshold, exclusion) -> tuple[int, list[tuple[str, np.ndarray]]]:
+    """The validation sets and their members (indices into the training clouds).
+
+    Multi-session: one set of every validation cloud (queries are every cloud that has a match in
+    another run). Single-session: one set per sequence that has a revisit inside the regions.
+    """
+    idx = np.flatnonzero(val)
+    if kind == "multi_session":
+        ok = matched_clouds(pos[idx], run[idx], time[idx], kind, threshold, exclusion).any()
+        return (len(idx), [("val", idx)]) if ok else (0, [])
+    groups = []
+    for r in np.unique(run[idx]):
+        members = idx[run[idx] == r]
+        if matched_clouds(pos[members], run[members], time[members], kind, threshold, exclusion).any():
+            groups.append((f"run{int(r)}", members))
+    return sum(len(m) for _, m in groups), groups
