@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from kdfplus_pl.data.store import DomainStore, Thresholds
+from kdfplus_pl.data.store import FORMAT_VERSION, DomainStore, Thresholds
 from kdfplus_pl.errors import ConfigError, DataError
 from kdfplus_pl.protocol import run
 
@@ -88,7 +88,7 @@ def test_store_of_an_older_format_says_to_rebuild(tmp_path):
     manifest = json.loads((store.root / "manifest.json").read_text())
     manifest["format_version"] = 1
     (store.root / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(DataError, match=r"format version 1, this package reads version 2\. Fix: delete .* prepare"):
+    with pytest.raises(DataError, match=rf"format version 1, this package reads version {FORMAT_VERSION}\. Fix: delete .* prepare"):
         DomainStore.open(store.root)
 
 

@@ -52,6 +52,31 @@ def test_results_json(full_run):
 
     png = Path(summary["run_dir"]) / "recall_matrix.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (Path(summary["run_dir"]) / "recall_matrix_val.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_results_json_has_a_validation_block_beside_the_test_figures(full_run, tiny_stores):
+    from kdfplus_pl.report import recall_summary
+
+    summary, _ = full_run
+    res = _results(summary)
+    val, R = res["val"], res["recall_at_1"]
+    V = val["recall_at_1"]
+    assert res["eval_split"] == "both"
+    for l in range(4):
+        assert [v is None for v in V[l]] == [v is None for v in R[l]]  # the same cells are scored
+    assert val["mean_recall_at_1"] == pytest.approx(mean_recall_at_1(V))
+    assert val["forgetting"] == pytest.approx(forgetting(V))
+    # The block is what recall_summary computes for its matrices, as the test figures at the top level.
+    again = recall_summary(res["domains"], V, val["recall_at_1pct"])
+    assert {k: val[k] for k in again} == json.loads(json.dumps(again).replace("NaN", "null"))  # NaN is written null
+    assert len(val["untrained_recall_at_1"]) == 4 and None not in val["untrained_recall_at_1"]
+    # Validation and test are different clouds, so their figures differ somewhere.
+    assert V != R
+    # The validation clouds are held-out training places: none of them trains, none is a test query.
+    for st in tiny_stores:
+        assert not set(st.val_idx) & set(st.train_idx)
+        assert not set(st.val_idx) & set(st.eval_idx[st.eval_query])
 
 
 def test_one_logger_with_protocol_level_steps(full_run):
@@ -68,12 +93,24 @@ def test_one_logger_with_protocol_level_steps(full_run):
     for k in range(1, 4):
         assert min(by_domain[k]) >= max(by_domain[k - 1])
     assert any(r.get("recall_at_1/inhouse_like") for r in rows)
+    assert any(r.get("val/recall_at_1/inhouse_like") for r in rows)  # the validation split beside it
 
 
 def test_same_seed_same_numbers(full_run, compose_cfg, tmp_path):
     summary, _ = full_run
     again = run(compose_cfg(f"output.root={tmp_path}"))
     assert _results(again)["recall_at_1"] == _results(summary)["recall_at_1"]
+    assert _results(again)["val"]["recall_at_1"] == _results(summary)["val"]["recall_at_1"]
+
+
+@pytest.mark.parametrize("split", ["val", "test"])
+def test_eval_split_scores_one_split_only(compose_cfg, tiny_stores, tmp_path, split):
+    res = _results(run(compose_cfg(f"output.root={tmp_path}", f"eval.split={split}", "protocol.stop_after=1",
+                                   "eval.untrained=false")))
+    if split == "val":
+        assert res["recall_at_1"] == [[None]] and res["val"]["recall_at_1"][0][0] is not None
+    else:
+        assert res["recall_at_1"][0][0] is not None and res["val"] is None
 
 
 def test_resume_after_stop_gives_same_numbers(full_run, compose_cfg, tmp_path):
@@ -87,6 +124,7 @@ def test_resume_after_stop_gives_same_numbers(full_run, compose_cfg, tmp_path):
     resumed = run(compose_cfg(f"output.root={tmp_path}"))
     assert resumed["run_dir"] == partial["run_dir"]  # same deterministic folder
     assert _results(resumed)["recall_at_1"] == _results(summary)["recall_at_1"]
+    assert _results(resumed)["val"] == _results(summary)["val"]  # restored from the protocol checkpoint
     # A rerun of a finished run trains nothing and reports the same numbers.
     again = run(compose_cfg(f"output.root={tmp_path}"))
     assert _results(again)["recall_at_1"] == _results(summary)["recall_at_1"]

@@ -45,8 +45,9 @@ log = logging.getLogger(__name__)
 # Bump on any change to what the generator outputs: it is part of every store's fingerprint.
 GENERATOR_VERSION = 2
 
-# Sizes and difficulty knobs. tiny: tests (fewer rays, built once per test session); default: the
-# demo and the results; large: users with time. Knobs (every preset, overridable per domain):
+# Sizes and difficulty knobs. tiny: tests (fewer rays, built once per test session; 48 scans over 400 m
+# leave each domain about 65 training clouds, four batches of 16, beside its validation split and ring);
+# default: the demo and the results; large: users with time. Knobs (every preset, overridable per domain):
 #   scene_change    scales every between-traversal change (cars, crowns, removals, new objects)
 #   lateral_offset  sigma (m) of a traversal's offset from its lane (lanes are 3.5 m apart)
 #   heading_noise   sigma (deg) of the vehicle's yaw about the road direction, per scan
@@ -57,7 +58,7 @@ GENERATOR_VERSION = 2
 _KNOBS = {"scene_change": 0.5, "lateral_offset": 0.5, "heading_noise": 2.0, "reverse_every": 4,
           "reverse_fraction": 0.2, "ray_scale": 1.0, "mount_yaw": 0.0}
 PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": {"traversals": 3, "scans_per_traversal": 36, "route_length": 300.0, "test_regions": 2,
+    "tiny": {"traversals": 3, "scans_per_traversal": 48, "route_length": 400.0, "test_regions": 2,
              **_KNOBS, "reverse_every": 3, "ray_scale": 0.25},
     "default": {"traversals": 4, "scans_per_traversal": 250, "route_length": 1000.0, "test_regions": 2, **_KNOBS},
     "large": {"traversals": 6, "scans_per_traversal": 500, "route_length": 2500.0, "test_regions": 4, **_KNOBS},
