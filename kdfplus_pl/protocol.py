@@ -313,7 +313,7 @@ class Scores:
             self.per_group.setdefault(str(t), {})[name] = res["per_group"]
 
     def evaluated(self) -> bool:
-        return any(v is not None for row in self.R for v in row) or bool(self.untrained)
+        return any(v is not None for row in [*self.R, self.untrained or []] for v in row)
 
 
 @dataclass
@@ -326,7 +326,9 @@ class _State:
     done: int = -1
     step_offset: int = 0
     batch_history: dict[str, list[int]] = field(default_factory=dict)
-    nonfinite_steps: int = 0  # training steps skipped for a NaN / infinite loss
+    nonfinite_steps: int = 0
+    # Seconds spent scoring each split (embedding and retrieval): what the validation split costs a run.
+    eval_seconds: dict[str, float] = field(default_factory=lambda: {"test": 0.0, "val": 0.0})  # training steps skipped for a NaN / infinite loss
     # The checkpoint a resume found for the interrupted domain (checked once: reading and hashing a
     # large checkpoint takes about a second); not saved.
     resume_found: dict[int, Path | None] = field(default_factory=dict)
@@ -346,6 +348,7 @@ class _State:
             "val": {"recall_at_1": self.val.R, "recall_at_1pct": self.val.R1pct,
                     "untrained_recall_at_1": self.val.untrained, "per_group": self.val.per_group},
             "nonfinite_steps": self.nonfinite_steps,
+            "eval_seconds": self.eval_seconds,
         }
 
     def restore(self, ckpt: dict[str, Any], module: ContinualLPRModule, buffer: MemoryBuffer | None) -> None:
@@ -358,6 +361,7 @@ class _State:
         self.step_offset = int(ckpt["step_offset"])
         self.batch_history = ckpt.get("batch_history", {})
         self.nonfinite_steps = int(ckpt.get("nonfinite_steps", 0))
+        self.eval_seconds = {**self.eval_seconds, **(ckpt.get("eval_seconds") or {})}
         val = ckpt.get("val") or {}
         for scores, saved in ((self.test, ckpt), (self.val, val)):
             if "recall_at_1" in saved:
@@ -422,8 +426,10 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
     elif cfg.eval.untrained:
         # The initial network's scores: the floor that training must lift (docs/choices.md).
         for split in eval_splits(cfg):
+            if split == "val" and not any(st.has_validation for st in stores):
+                continue  # eval.split=both on stores prepared without one (validation.fraction=0)
             scores = getattr(state, split)
-            scores.untrained = [float(evaluate_domain(module, st, cfg.eval.batch_size, progress_bar, split)["recall_at_1"])
+            scores.untrained = [float(_timed_eval(state, module, st, cfg, progress_bar, split)["recall_at_1"])
                                 if split == "test" or st.has_validation else None for st in stores]
             print(f"[kdfplus] untrained R@1 ({_SPLIT_LABEL[split]}): " + ", ".join(
                 f"{n}={_num(u)}" for n, u in zip(names, scores.untrained)), flush=True)
@@ -532,7 +538,7 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
         for split in splits:
             if split == "val" and not stores[e].has_validation:
                 continue  # eval.split=both on a store prepared without one (validation.fraction=0)
-            res = evaluate_domain(module, stores[e], cfg.eval.batch_size, progress_bar, split)
+            res = _timed_eval(state, module, stores[e], cfg, progress_bar, split)
             getattr(state, split).record(t, e, names[e], res)
             if len(res["per_group"]) > 1:
                 print(f"[kdfplus]   {names[e]} ({_SPLIT_LABEL[split]}): " +
@@ -572,6 +578,13 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
 
 
 _SPLIT_LABEL = {"test": "test", "val": "validation"}
+
+
+def _timed_eval(state: _State, module, store: DomainStore, cfg: DictConfig, progress: bool, split: str) -> dict:
+    t0 = time.perf_counter()
+    res = evaluate_domain(module, store, cfg.eval.batch_size, progress, split)
+    state.eval_seconds[split] += time.perf_counter() - t0
+    return res
 
 
 def _num(v: float | None) -> str:
@@ -687,7 +700,7 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
                "untrained_recall_at_1": first(state.test.untrained), "wall_time_s": time.perf_counter() - t_start,
                "completed_steps": k, "protocol_domains": names, "train_steps": state.step_offset,
                "recall_at_1_per_group": state.test.per_group, "nonfinite_steps_skipped": state.nonfinite_steps,
-               "machine": machine_info(), **peak_memory_mb()},
+               "eval_time_s": state.eval_seconds, "machine": machine_info(), **peak_memory_mb()},
     )
     tested = state.test.evaluated()
     heatmap = None
