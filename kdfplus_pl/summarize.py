@@ -24,12 +24,17 @@ KEEP = ("domains", "recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_
         "seed", "untrained_recall_at_1", "wall_time_s", "peak_rss_mb",
         # Another CPU or thread count trains on another trajectory (docs/choices.md): a kept run says which.
         "machine")
+# The validation split's figures that a trimmed copy keeps (``--split val`` tabulates them).
+VAL_KEEP = ("recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "untrained_recall_at_1")
+SPLIT_KEYS = ("recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "untrained_recall_at_1")
 # What the tables and figures read from every run; a file without them is refused by name.
 REQUIRED = ("domains", "recall_at_1", "method", "backbone", "seed")  # mR@1 and F may be null (one step)
 
 
 def trim(result: dict[str, Any]) -> dict[str, Any]:
     out = {k: result.get(k) for k in KEEP}
+    val = result.get("val")
+    out["val"] = {k: val.get(k) for k in VAL_KEEP} if isinstance(val, dict) else None
     cfg = result.get("config") or {}
     out["settings"] = {
         "epochs": (cfg.get("trainer") or {}).get("max_epochs"),
@@ -95,6 +100,17 @@ def one_run_per_seed(results: list[dict[str, Any]], files: list[str], keep_newes
               file=sys.stderr)
         chosen[key] = newer
     return [results[i] for i in sorted(chosen.values())]
+
+
+def on_split(result: dict[str, Any], split: str, name: str) -> dict[str, Any]:
+    """The run with its validation figures where the tables read the test ones (``--split val``)."""
+    if split == "test":
+        return result
+    val = result.get("val")
+    if not isinstance(val, dict) or val.get("recall_at_1") is None:
+        raise SystemExit(f"kdfplus-report: error: {name} has no validation figures (a run without a validation "
+                         "split, or measured before it existed); drop it, or tabulate the test figures (--split test)")
+    return {**result, **{k: val.get(k) for k in SPLIT_KEYS}}
 
 
 def _mean(values):
@@ -171,6 +187,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="of two runs with the same method, backbone and seed keep the newer file (default: refuse)")
     ap.add_argument("--csv", help="also write the Table II layout as CSV here")
     ap.add_argument("--figures", help="folder for the heat-map grid and the first-domain curves (PNG)")
+    ap.add_argument("--split", choices=("test", "val"), default="test",
+                    help="tabulate the test sets' figures (default) or the validation split's")
     args = ap.parse_args(argv)
     results = []
     for f in args.files:
@@ -199,6 +217,9 @@ def main(argv: list[str] | None = None) -> None:
         out.mkdir(parents=True, exist_ok=True)
         for r in results:
             (out / f"{r['method']}-{r['backbone']}-seed{r['seed']}.json").write_text(json.dumps(r, indent=1) + "\n")
+    results = [on_split(r, args.split, f"{r['method']} / {r['backbone']} seed {r['seed']}") for r in results]
+    if args.split == "val":
+        print("Validation split (held-out places of each training region)\n")
     print(table(results))
     md, rows = paper_table(results)
     print("\n" + md)

@@ -1,5 +1,6 @@
 import json
 
+import pytest
 
 from kdfplus_pl.summarize import main, table, trim
 
@@ -107,3 +108,22 @@ def test_missing_or_foreign_files_are_named(tmp_path, capsys):
         assert exit_info.value.code == 2
         err = capsys.readouterr().err
         assert bad in err and says in err
+
+
+def test_split_val_tabulates_the_validation_figures_and_collect_keeps_them(tmp_path, capsys):
+    with_val = {**_result("kdf", 0, 45.0, 4.0),
+                "val": {"recall_at_1": [[70.0, None], [61.0, 80.0]], "mean_recall_at_1": 70.5, "forgetting": 9.0,
+                        "forgetting_common": 9.0, "untrained_recall_at_1": [20.0, 30.0], "mean_recall_at_1_curve": [1]}}
+    src = tmp_path / "results.json"
+    src.write_text(json.dumps(with_val))
+    main([str(src), "--collect", str(tmp_path / "kept"), "--split", "val"])
+    out = capsys.readouterr().out
+    assert "Validation split" in out and "| kdf | pnv | 1 | 70.50 | 9.00 |" in out and "45.00" not in out
+    kept = json.loads((tmp_path / "kept" / "kdf-pnv-seed0.json").read_text())
+    assert kept["val"]["mean_recall_at_1"] == 70.5 and "mean_recall_at_1_curve" not in kept["val"]
+    main([str(tmp_path / "kept" / "kdf-pnv-seed0.json")])  # the kept copy tabulates its test figures as before
+    assert "| kdf | pnv | 1 | 45.00 | 4.00 |" in capsys.readouterr().out
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(_result("kdf", 1, 45.0, 4.0)))
+    with pytest.raises(SystemExit, match="no validation figures"):
+        main([str(old), "--split", "val"])
