@@ -311,13 +311,18 @@ def _write_legacy(tmp_path, info):
     return paths
 
 
+def legacy_domain(tmp_path, paths) -> dict:
+    """A domain reading the pickles ``_write_legacy`` wrote (multi-session: with a query pickle)."""
+    return {"name": "legacy", "thresholds": {"train_positive": 10, "train_negative": 50, "test": 25},
+            "source": {"kind": "legacy_pickle", "train_pickle": str(paths["train"]),
+                       "database_pickle": str(paths["db"]), "query_pickle": str(paths["query"]),
+                       "dataset_root": str(tmp_path)}}
+
+
 def test_legacy_pickles_are_read_safely(tmp_path):
     info = write_pnv_benchmark(tmp_path / "oxford", runs=2, places=8, points=POINTS)
     paths = _write_legacy(tmp_path, info)
-    d = {"name": "legacy", "thresholds": {"train_positive": 10, "train_negative": 50, "test": 25},
-         "source": {"kind": "legacy_pickle", "train_pickle": str(paths["train"]),
-                    "database_pickle": str(paths["db"]), "query_pickle": str(paths["query"]),
-                    "dataset_root": str(tmp_path)}}
+    d = legacy_domain(tmp_path, paths)
     store = _prepare(d, tmp_path / "s")
     c = store.manifest["counts"]
     assert c["train"] == 16 and c["eval"] == 8 and c["eval_queries"] == 4

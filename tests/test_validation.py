@@ -20,7 +20,7 @@ from kdfplus_pl.errors import ConfigError, DataError
 from kdfplus_pl.protocol import domain_recall
 
 from miniatures import write_kitti, write_mulran, write_pnv_benchmark
-from test_real_sources import POINTS, _brute_multi, _brute_single, _domain, _write_legacy
+from test_real_sources import POINTS, _brute_multi, _brute_single, _domain, _write_legacy, legacy_domain
 
 THR = Thresholds(train_positive=10, train_negative=50, test=25)
 MULTI = {"kind": "multi_session", "groups": ["all"]}
@@ -173,10 +173,7 @@ def test_kitti_layout_validation(compose_cfg, tmp_path):
 def test_legacy_pickle_validation(tmp_path):
     info = write_pnv_benchmark(tmp_path / "oxford", runs=3, places=60, points=POINTS)
     paths = _write_legacy(tmp_path, info)
-    d = {"name": "legacy", "thresholds": {"train_positive": 10, "train_negative": 50, "test": 25},
-         "source": {"kind": "legacy_pickle", "train_pickle": str(paths["train"]),
-                    "database_pickle": str(paths["db"]), "query_pickle": str(paths["query"]),
-                    "dataset_root": str(tmp_path)}}
+    d = legacy_domain(tmp_path, paths)
     store = _prepare(d, tmp_path / "s")
     _check_store(store, _multi)
     assert len(np.unique(store.runs[store.val_idx])) == 3  # each training tuple keeps its run folder
