@@ -44,6 +44,7 @@ from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.loggers import finish_loggers, log_config, log_recall_matrix
 from kdfplus_pl.metrics import multi_session_recall, single_session_recall
 from kdfplus_pl.module import ContinualLPRModule
+from kdfplus_pl.provenance import code_commit, generator_version, machine_info
 from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, recall_summary, write_results_json
 from kdfplus_pl.requeue import RequeueOnWarning, requeue_active, requeue_on_warning
 from kdfplus_pl.run_guard import RunLock, check_config_unchanged, check_writable, checkpoint_bytes
@@ -446,7 +447,7 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
                 log_recall_matrix(loggers, names, state.val.R, prefix="val/")
             if on_step is not None:
                 on_step(t, {"test": state.test.R, "val": state.val.R})
-        summary = _finish(cfg, state, run_dir, loggers, t_start) if writer else {"run_dir": str(run_dir)}
+        summary = _finish(cfg, state, stores, run_dir, loggers, t_start) if writer else {"run_dir": str(run_dir)}
     except BaseException:
         finish_loggers(loggers, "failed")
         raise
@@ -647,27 +648,8 @@ def peak_memory_mb() -> dict[str, float]:
             "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / kb}
 
 
-def machine_info() -> dict[str, Any]:
-    """What the numbers depend on beyond code, seed and data: another CPU or torch thread count rounds
-    float32 differently and training follows another trajectory (docs/choices.md). This is the machine that
-    wrote results.json; a resumed run may have trained its earlier steps elsewhere. ``cuda_device`` names
-    the first GPU present, used or not: the saved config's ``trainer.accelerator`` says which ran."""
-    import platform
-
-    import torch
-
-    cpu = ""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
-    except OSError:
-        pass
-    return {"cpu": cpu or platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads(),
-            "torch": torch.__version__, "python": platform.python_version(),
-            "cuda_device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
-
-
-def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_start: float) -> dict[str, Any]:
+def _finish(cfg: DictConfig, state: _State, stores: list[DomainStore], run_dir: Path, loggers: list,
+            t_start: float) -> dict[str, Any]:
     """results.json over the completed steps (test figures at the top level, the validation split's in
     its ``val`` block), plots and the printed tables."""
     names, T = state.names, len(state.names)
@@ -700,7 +682,8 @@ def _finish(cfg: DictConfig, state: _State, run_dir: Path, loggers: list, t_star
                "untrained_recall_at_1": first(state.test.untrained), "wall_time_s": time.perf_counter() - t_start,
                "completed_steps": k, "protocol_domains": names, "train_steps": state.step_offset,
                "recall_at_1_per_group": state.test.per_group, "nonfinite_steps_skipped": state.nonfinite_steps,
-               "eval_time_s": state.eval_seconds, "machine": machine_info(), **peak_memory_mb()},
+               "eval_time_s": state.eval_seconds, "machine": machine_info(), "code_commit": code_commit(),
+               "generator_version": generator_version([st.manifest for st in stores]), **peak_memory_mb()},
     )
     tested = state.test.evaluated()
     heatmap = None

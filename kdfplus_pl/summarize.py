@@ -17,13 +17,15 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 from pathlib import Path
 from typing import Any
 
 KEEP = ("domains", "recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "method", "backbone",
         "seed", "untrained_recall_at_1", "wall_time_s", "peak_rss_mb",
-        # Another CPU or thread count trains on another trajectory (docs/choices.md): a kept run says which.
-        "machine")
+        # Another CPU or thread count trains on another trajectory (docs/choices.md): a kept run says which,
+        # and on which code and benchmark generator (null for real data).
+        "machine", "code_commit", "generator_version", "eval_split")
 # The validation split's figures that a trimmed copy keeps (``--split val`` tabulates them).
 VAL_KEEP = ("recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "untrained_recall_at_1")
 SPLIT_KEYS = ("recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "untrained_recall_at_1")
@@ -82,8 +84,6 @@ def one_run_per_seed(results: list[dict[str, Any]], files: list[str], keep_newes
     A stale run of an older config, or a variant such as another ω, lands there easily; ``keep_newest``
     keeps the file modified last instead, and says which it dropped.
     """
-    import sys
-
     chosen: dict[tuple, int] = {}
     for i, r in enumerate(results):
         key = (r["method"], r["backbone"], r["seed"])
@@ -111,6 +111,25 @@ def on_split(result: dict[str, Any], split: str, name: str) -> dict[str, Any]:
         raise SystemExit(f"kdfplus-report: error: {name} has no validation figures (a run without a validation "
                          "split, or measured before it existed); drop it, or tabulate the test figures (--split test)")
     return {**result, **{k: val.get(k) for k in SPLIT_KEYS}}
+
+
+def mixed_provenance(results: list[dict[str, Any]]) -> list[str]:
+    """Warnings for the rows of one backbone and seed that come from different machines (CPU, torch
+    threads) or commits: their trajectories differ for reasons besides the method, so a paired
+    comparison between them (one method minus another, seed by seed) mixes in that difference."""
+    seen: dict[tuple[str, Any], dict[tuple, list[str]]] = {}
+    for r in results:
+        m = r.get("machine") or {}
+        key = (m.get("cpu"), m.get("torch_threads"), r.get("code_commit"))
+        seen.setdefault((r["backbone"], r["seed"]), {}).setdefault(key, []).append(r["method"])
+    out = []
+    for (backbone, seed), kinds in sorted(seen.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
+        if len(kinds) > 1:
+            parts = "; ".join(f"{sorted(ms)} on {cpu or '?'}, {threads or '?'} thread(s), commit "
+                              f"{(commit or '?')[:12]}" for (cpu, threads, commit), ms in kinds.items())
+            out.append(f"{backbone} seed {seed} mixes machines or commits: {parts}. Differences between these "
+                       "rows include the machine's or the code's, not only the method's.")
+    return out
 
 
 def _mean(values):
@@ -218,6 +237,8 @@ def main(argv: list[str] | None = None) -> None:
         for r in results:
             (out / f"{r['method']}-{r['backbone']}-seed{r['seed']}.json").write_text(json.dumps(r, indent=1) + "\n")
     results = [on_split(r, args.split, f"{r['method']} / {r['backbone']} seed {r['seed']}") for r in results]
+    for warning in mixed_provenance(results):
+        print(f"kdfplus-report: warning: {warning}", file=sys.stderr)
     if args.split == "val":
         print("Validation split (held-out places of each training region)\n")
     print(table(results))

@@ -53,6 +53,23 @@ def test_results_json(full_run):
     png = Path(summary["run_dir"]) / "recall_matrix.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (Path(summary["run_dir"]) / "recall_matrix_val.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # What the numbers were measured on: the code and the embedded benchmark's generator.
+    import re
+
+    from kdfplus_pl.data.sources.synthetic import GENERATOR_VERSION
+
+    assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", res["code_commit"])
+    assert res["generator_version"] == GENERATOR_VERSION
+
+
+def test_generator_version_is_null_for_real_data():
+    from kdfplus_pl.provenance import generator_version
+
+    real = [{"source": {"kind": "mulran"}}, {"source": {"kind": "pointnetvlad"}}]
+    assert generator_version(real) is None
+    assert generator_version([*real, {"source": {"kind": "synthetic", "generator_version": 2}}]) == 2
+    with pytest.raises(ValueError, match="generator versions"):
+        generator_version([{"source": {"kind": "synthetic", "generator_version": v}} for v in (2, 3)])
 
 
 def test_results_json_has_a_validation_block_beside_the_test_figures(full_run, tiny_stores):

@@ -127,3 +127,17 @@ def test_split_val_tabulates_the_validation_figures_and_collect_keeps_them(tmp_p
     old.write_text(json.dumps(_result("kdf", 1, 45.0, 4.0)))
     with pytest.raises(SystemExit, match="no validation figures"):
         main([str(old), "--split", "val"])
+
+
+def test_a_paired_comparison_that_mixes_machines_or_commits_is_warned_about(tmp_path, capsys):
+    amd = {"cpu": "AMD EPYC", "torch_threads": 1}
+    rows = [("finetune", 0, amd, "a" * 40), ("kdf", 0, amd, "a" * 40), ("kdf", 1, amd, "a" * 40),
+            ("finetune", 1, {"cpu": "Intel Xeon", "torch_threads": 1}, "a" * 40), ("lwf", 1, amd, "b" * 40)]
+    files = []
+    for k, (method, seed, machine, commit) in enumerate(rows):
+        files.append(tmp_path / f"{k}.json")
+        files[-1].write_text(json.dumps({**_result(method, seed, 50.0, 1.0), "machine": machine, "code_commit": commit}))
+    main([str(f) for f in files])
+    err = capsys.readouterr().err
+    assert "pnv seed 1 mixes machines or commits" in err and "Intel Xeon" in err and "bbbbbbbbbbbb" in err
+    assert "seed 0" not in err  # one machine and one commit: nothing to say

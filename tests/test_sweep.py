@@ -73,7 +73,7 @@ def test_local_sweep_three_trials_kdf_plus(tmp_path, data_root, tiny_stores):
         # The objectives a spec may name are exactly a run's numeric results (the seed is a setting).
         numeric = {k for k, v in res.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         numeric |= {f"val.{k}" for k, v in res["val"].items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        assert numeric - {"seed"} == set(sweep.OBJECTIVE_KEYS)
+        assert numeric - {"seed", "generator_version"} == set(sweep.OBJECTIVE_KEYS)  # settings, not results
     out = sweep.summary(spec, storage, tmp_path / "sweep", None)
     assert out["best"] and all(Path(p).exists() for p in out["plots"])
     # The summary shows each best trial's test figures beside its validation objective, read from its run.
