@@ -43,6 +43,10 @@ def test_offline_wandb_run_holds_the_recall_table_and_summary(compose_cfg, tiny_
     final = [t for t in final if t["columns"] == ["step", "oxford_like", "dcc_like"]]
     assert final and final[0]["data"][1][1:] == pytest.approx(summary["recall_at_1"][1])
     assert list((files / "media" / "images").glob("recall_matrix_heatmap*.png"))
+    # The validation split's matrix and figures beside the test sets'
+    val = [json.loads(t.read_text()) for t in (files / "media" / "table").rglob("val/recall_matrix*.table.json")]
+    assert any(t["data"][1][1:] == pytest.approx(summary["val"]["recall_at_1"][1]) for t in val)
+    assert b"val/mean_recall_at_1" in _record(run_dir, (b"val/mean_recall_at_1",))
     assert (run_dir / "logs" / "metrics.csv").exists()  # the CSV logger stays on
 
     # A rerun (a requeued job) continues the same wandb run id.
