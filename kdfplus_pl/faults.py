@@ -8,6 +8,7 @@ the signal the n-th time (1-based) the process reaches ``point``. The points:
 ``train_step``         after a training batch (the step counts within the process)
 ``evaluate``           in the middle of embedding a domain's evaluation clouds
 ``memory_update``      after the memory selected a domain's pairs, before they are stored
+``alpha_search``       after one fusion weight of ``method.fusion.alpha: auto`` was scored
 ``checkpoint_write``   while a checkpoint is being written (temp file complete, not yet renamed)
 =====================  =================================================================
 
@@ -22,7 +23,7 @@ from __future__ import annotations
 import os
 import signal
 
-POINTS = ("prepare_chunk", "train_step", "evaluate", "memory_update", "checkpoint_write")
+POINTS = ("prepare_chunk", "train_step", "evaluate", "memory_update", "alpha_search", "checkpoint_write")
 _counts: dict[str, int] = {}
 
 

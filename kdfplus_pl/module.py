@@ -14,6 +14,7 @@ restarts ``global_step`` and the curves of domain 2 must follow domain 1's.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from typing import Any, Sequence
 
@@ -30,6 +31,26 @@ from kdfplus_pl.faults import fault_point
 from kdfplus_pl.losses import BatchHardTripletLoss
 from kdfplus_pl.methods.compose import Method
 from kdfplus_pl.models.loss_head import LossHead, loss_head_mse
+
+
+@contextlib.contextmanager
+def batch_statistics(model: nn.Module):
+    """Inside: ``model``'s BatchNorm layers normalise with the batch's own statistics, as in training, and
+    leave their running statistics (and counters) as they were; everything else stays in its mode."""
+    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    saved = [(m.training, m.momentum, m.num_batches_tracked.clone() if m.num_batches_tracked is not None else None)
+             for m in norms]
+    for m in norms:
+        m.train()
+        m.momentum = 0.0  # running = (1 - 0) * running + 0 * batch: unchanged
+    try:
+        yield model
+    finally:
+        for m, (training, momentum, tracked) in zip(norms, saved):
+            m.train(training)
+            m.momentum = momentum
+            if tracked is not None:
+                m.num_batches_tracked.copy_(tracked)
 
 
 class ContinualLPRModule(L.LightningModule):
@@ -170,13 +191,7 @@ class ContinualLPRModule(L.LightningModule):
             pred = self.loss_head(out["gem"].detach() if self.head_detach_input else out["gem"])
             terms["loss_head"] = loss_head_mse(pred, pr.per_sample, pr.valid)
         if self.teacher is not None:
-            # The teacher's embeddings of the memory batch, computed once, serve L_KD and L_Rehearsal.
-            with torch.no_grad():
-                if self.method.teacher_on_current:
-                    out["teacher_all"] = self.teacher(clouds, gem_rows=False)["embedding"]
-                    out["teacher_memory"] = out["teacher_all"][mem_idx]
-                elif mem_idx.numel():
-                    out["teacher_memory"] = self.teacher(clouds[mem_idx], gem_rows=False)["embedding"]
+            out.update(self._teacher_embeddings(clouds, cur_idx, mem_idx))
         for part in self.parts:
             terms.update(part.loss(self, batch, out))
         # A part may replace the plain sum by its own combination (MICL: uncertainty weighting); at most one.
@@ -203,6 +218,37 @@ class ContinualLPRModule(L.LightningModule):
         if self.protocol_loggers and self.global_step % self.log_every_n_steps == 0 and not self.trainer.fast_dev_run:
             self.log_protocol({k: float(v) for k, v in stats.items()} | {"lr": self.optimizers().param_groups[0]["lr"]})
         return {"loss": total, "num_triplets": pr.num_triplets, "num_nonzero": pr.num_nonzero}
+
+    @torch.no_grad()
+    def _teacher_embeddings(self, clouds, cur_idx, mem_idx) -> dict[str, torch.Tensor]:
+        """The teacher's embeddings of the memory batch (and of the whole batch where a part needs them),
+        computed once; they serve L_KD and L_Rehearsal.
+
+        ``teacher_norm=running``: the teacher in eval mode. ``batch``: its BatchNorm normalises the same
+        sub-batches the student's does (the memory clouds alone under ``memory_forward=separate``, the whole
+        batch otherwise) with their own statistics, leaving its running statistics untouched, so a teacher
+        identical to the student gives the student's embeddings: zero distillation loss and gradient."""
+        def embed(rows=None):
+            return self.teacher(clouds if rows is None else clouds[rows], gem_rows=False)["embedding"]
+
+        batch_norm = self.method.teacher_norm == "batch"
+        separate = batch_norm and self.method.memory_forward == "separate"
+        out: dict[str, torch.Tensor] = {}
+        with batch_statistics(self.teacher) if batch_norm else contextlib.nullcontext():
+            if separate:
+                if mem_idx.numel() < 2:  # BatchNorm needs two samples; no distillation term uses fewer
+                    return out
+                out["teacher_memory"] = embed(mem_idx)
+                if self.method.teacher_on_current:
+                    full = out["teacher_memory"].new_empty((len(clouds), out["teacher_memory"].shape[1]))
+                    out["teacher_all"] = full.index_put((cur_idx,), embed(cur_idx)).index_put(
+                        (mem_idx,), out["teacher_memory"])
+            elif self.method.teacher_on_current or batch_norm:
+                out["teacher_all"] = embed()
+                out["teacher_memory"] = out["teacher_all"][mem_idx]
+            elif mem_idx.numel():
+                out["teacher_memory"] = embed(mem_idx)
+        return out
 
     def _forward_separately(self, clouds, cur_idx, mem_idx, gem_rows) -> dict[str, torch.Tensor]:
         """Current and memory clouds in two forward passes, so BatchNorm normalises each by its own batch.

@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any, Callable
 
 import lightning as L
-import numpy as np
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
@@ -38,11 +37,11 @@ from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.data.store import DomainStore
 from kdfplus_pl.data.memory_data import MemoryDataset
 from kdfplus_pl.errors import ConfigError
+from kdfplus_pl.evaluation import boundary_selection, domain_recall, evaluate_domain  # noqa: F401 (re-exported)
 from kdfplus_pl.memory.buffer import MemoryBuffer
 from kdfplus_pl.memory.policies import equal_shares
 from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.loggers import finish_loggers, log_config, log_recall_matrix
-from kdfplus_pl.metrics import multi_session_recall, single_session_recall
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.provenance import code_commit, generator_version, machine_info
 from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, recall_summary, write_results_json
@@ -97,41 +96,6 @@ def resolve_run_dir(cfg: DictConfig) -> Path:
     if cfg.output.get("run_dir"):
         return Path(str(cfg.output.run_dir)).expanduser()
     return Path(str(cfg.output.root)).expanduser() / run_id(cfg)
-
-
-def domain_recall(emb, store: DomainStore, split: str = "test") -> dict[str, Any]:
-    """Score one domain's test (or validation) embeddings by its protocol (the manifest's ``evaluation``).
-
-    Each evaluation set (group) is scored on its own; the domain's Recall@1 and Recall@1% are the
-    unweighted means over the groups (In-house's three regions, MulRan's sequences 02 and 03), as
-    the CL-LPR evaluators average their files. ``per_group`` keeps each set's Recall@1.
-    """
-    ev, spec, thr = store.eval_arrays(split), store.split(split).spec, store.thresholds.test
-    per_group: dict[str, dict[str, float]] = {}
-    for g, name in enumerate(spec["groups"]):
-        m = ev["group"] == g
-        idx = torch.as_tensor(np.flatnonzero(m))
-        if spec["kind"] == "multi_session":
-            r = multi_session_recall(emb[idx], ev["positions"][m], ev["runs"][m], ev["is_query"][m], thr)
-        else:
-            r = single_session_recall(emb[idx], ev["positions"][m], ev["timestamps"][m], thr,
-                                      float(spec["exclusion_s"]))
-        per_group[name] = r
-    return {
-        "recall_at_1": float(np.mean([r["recall_at_1"] for r in per_group.values()])),
-        "recall_at_1pct": float(np.mean([r["recall_at_1pct"] for r in per_group.values()])),
-        "per_group": {name: float(r["recall_at_1"]) for name, r in per_group.items()},
-    }
-
-
-def evaluate_domain(module: ContinualLPRModule, store: DomainStore, batch_size: int, progress: bool,
-                    split: str = "test") -> dict[str, Any]:
-    """Recall@1 / Recall@1% of one domain's test set or validation split under its own evaluation
-    protocol (see :func:`domain_recall`)."""
-    dm = DomainDataModule(store, 0, eval_batch_size=batch_size)
-    desc = f"evaluating {store.name}" + (" (validation)" if split == "val" else "")
-    emb = module.embed(dm.eval_dataloader(split), progress=progress, desc=desc)
-    return domain_recall(emb, store, split)
 
 
 def instantiate_backbone(cfg: DictConfig) -> torch.nn.Module:
@@ -417,6 +381,7 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
     # The initial weights come from the seed alone, whatever ran before in this process.
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = build_module(cfg)
+    _check_boundary_choices(module, stores)
     check_writable(run_dir, checkpoint_bytes(sum(p.numel() for p in module.parameters()), module.method.needs_teacher, T))
     buffer = MemoryBuffer(module.method.num_pairs) if module.method.uses_memory else None
     state = _State(names=names, test=Scores.empty(T), val=Scores.empty(T))
@@ -447,7 +412,8 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
                 log_recall_matrix(loggers, names, state.val.R, prefix="val/")
             if on_step is not None:
                 on_step(t, {"test": state.test.R, "val": state.val.R})
-        summary = _finish(cfg, state, stores, run_dir, loggers, t_start) if writer else {"run_dir": str(run_dir)}
+        summary = (_finish(cfg, state, stores, module.parts, run_dir, loggers, t_start) if writer
+                   else {"run_dir": str(run_dir)})
     except BaseException:
         finish_loggers(loggers, "failed")
         raise
@@ -530,7 +496,14 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     state.nonfinite_steps += module.nonfinite_steps
     module.nonfinite_steps = 0
 
-    # The boundary, in this order: fusion (a part's on_domain_end) → evaluate → memory update.
+    # The boundary, in this order: choices on held-out data → fusion (a part's on_domain_end) → evaluate →
+    # memory update. A choice reads only what the continual setting allows (evaluation.boundary_selection).
+    choosers = [p for p in module.parts if p.chooses_at_boundary] if module.teacher is not None else []
+    if choosers:
+        selection = boundary_selection(stores, t, buffer)
+        for part in choosers:
+            chosen = part.choose(module, selection, t, cfg.eval.batch_size)
+            print(f"[kdfplus] {part.part_name} at step {t + 1}: {chosen}", flush=True)
     for part in module.parts:
         part.on_domain_end(module, trainer, t)
     eval_domains = range(T) if cfg.eval.all_domains or joint else range(t + 1)
@@ -610,6 +583,17 @@ def _check_validation(cfg: DictConfig, stores: list[DomainStore]) -> None:
                               "eval.split=test.")
 
 
+def _check_boundary_choices(module: ContinualLPRModule, stores: list[DomainStore]) -> None:
+    """A part that chooses at the boundaries (method.fusion.alpha=auto) reads each later domain's
+    validation split: a store without one fails before training, naming the fix."""
+    choosers = [p.part_name for p in module.parts if p.chooses_at_boundary]
+    missing = [st.name for st in stores[1:] if not st.has_validation]
+    if choosers and missing:
+        raise ConfigError(f"method '{module.method.name}': {choosers} choose a setting at each boundary on the "
+                          f"validation split, but the domain(s) {missing} have none (validation.fraction=0). Fix: "
+                          "data.validation.fraction=0.1 (the default), or a fixed setting (method.fusion.alpha=0.5).")
+
+
 def prune_domain_checkpoints(ckpt_dir: Path) -> None:
     """Delete a finished domain's Lightning checkpoints once the next step's protocol checkpoint exists.
 
@@ -648,8 +632,8 @@ def peak_memory_mb() -> dict[str, float]:
             "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / kb}
 
 
-def _finish(cfg: DictConfig, state: _State, stores: list[DomainStore], run_dir: Path, loggers: list,
-            t_start: float) -> dict[str, Any]:
+def _finish(cfg: DictConfig, state: _State, stores: list[DomainStore], module_parts: list, run_dir: Path,
+            loggers: list, t_start: float) -> dict[str, Any]:
     """results.json over the completed steps (test figures at the top level, the validation split's in
     its ``val`` block), plots and the printed tables."""
     names, T = state.names, len(state.names)
@@ -682,6 +666,7 @@ def _finish(cfg: DictConfig, state: _State, stores: list[DomainStore], run_dir: 
                "untrained_recall_at_1": first(state.test.untrained), "wall_time_s": time.perf_counter() - t_start,
                "completed_steps": k, "protocol_domains": names, "train_steps": state.step_offset,
                "recall_at_1_per_group": state.test.per_group, "nonfinite_steps_skipped": state.nonfinite_steps,
+               "parts": {p.part_name: p.summary() for p in module_parts if p.summary()},
                "eval_time_s": state.eval_seconds, "machine": machine_info(), "code_commit": code_commit(),
                "generator_version": generator_version([st.manifest for st in stores]), **peak_memory_mb()},
     )

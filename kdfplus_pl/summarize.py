@@ -25,7 +25,7 @@ KEEP = ("domains", "recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_
         "seed", "untrained_recall_at_1", "wall_time_s", "peak_rss_mb",
         # Another CPU or thread count trains on another trajectory (docs/choices.md): a kept run says which,
         # and on which code and benchmark generator (null for real data).
-        "machine", "code_commit", "generator_version", "eval_split")
+        "machine", "code_commit", "generator_version", "eval_split", "parts")
 # The validation split's figures that a trimmed copy keeps (``--split val`` tabulates them).
 VAL_KEEP = ("recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "untrained_recall_at_1")
 SPLIT_KEYS = ("recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "untrained_recall_at_1")

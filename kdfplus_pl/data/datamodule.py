@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from kdfplus_pl.data.sampler import PairBatchSampler, StatefulPairLoader
-from kdfplus_pl.data.store import DomainStore
+from kdfplus_pl.data.store import DomainStore, EvalSet
 
 
 def geometric_masks(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -75,7 +75,7 @@ class PairDataset(Dataset):
 class EvalDataset(Dataset):
     """The clouds of one domain's test set (databases of every run) or validation split, in their order."""
 
-    def __init__(self, store: DomainStore, split: str = "test"):
+    def __init__(self, store: DomainStore, split: "str | EvalSet" = "test"):
         self.store = store
         self.idx = store.split(split).idx
 
@@ -211,7 +211,7 @@ class DomainDataModule(L.LightningDataModule):
         return DataLoader(PairDataset(self.store, self.domain_id), batch_size=self.eval_batch_size, shuffle=False,
                           collate_fn=_identity, num_workers=self.num_workers)
 
-    def eval_dataloader(self, split: str = "test") -> DataLoader:
+    def eval_dataloader(self, split: "str | EvalSet" = "test") -> DataLoader:
         """The test set's clouds (``split="test"``) or the validation split's (``"val"``), in order.
 
         A choice made at this domain's boundary (the continual setting) may read its ``"val"`` loader

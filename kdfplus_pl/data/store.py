@@ -150,8 +150,11 @@ class DomainStore:
     def has_validation(self) -> bool:
         return len(self.val_idx) > 0
 
-    def split(self, name: str) -> EvalSet:
-        """The test set (``"test"``, the published protocol) or the validation split (``"val"``)."""
+    def split(self, name: "str | EvalSet") -> EvalSet:
+        """The test set (``"test"``, the published protocol) or the validation split (``"val"``); an
+        :class:`EvalSet` of this store (the memory's clouds at a boundary) is returned as it is."""
+        if isinstance(name, EvalSet):
+            return name
         if name == "test":
             return EvalSet("test", self.eval_idx, self.eval_query, self.eval_group, self.evaluation)
         if name == "val":
@@ -431,7 +434,7 @@ class DomainStore:
         return int((matched & es.query[members]).sum())
 
     # ------------------------------------------------------------ eval truth
-    def eval_arrays(self, split: str = "test") -> dict[str, np.ndarray]:
+    def eval_arrays(self, split: "str | EvalSet" = "test") -> dict[str, np.ndarray]:
         """Positions, runs, timestamps, query flags and groups of a split's clouds, in its order."""
         es = self.split(split)
         return {

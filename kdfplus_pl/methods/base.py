@@ -45,6 +45,19 @@ class MethodPart:
     def on_domain_end(self, module, trainer, domain_id: int) -> None:
         """After ``fit`` on a domain, before evaluation."""
 
+    #: True when the part chooses a setting at the boundary (:meth:`choose`, before :meth:`on_domain_end`).
+    chooses_at_boundary = False
+
+    def choose(self, module, selection, domain_id: int, batch_size: int) -> dict[str, Any]:
+        """Choose a setting from ``selection`` (:func:`kdfplus_pl.evaluation.boundary_selection`: the memory's
+        clouds of the past domains and the current domain's validation split, nothing else), keep it in
+        the part's state, and return what was chosen (printed)."""
+        return {}
+
+    def summary(self) -> dict[str, Any]:
+        """What the part reports in results.json's ``parts`` block (e.g. the fusion weight of each step)."""
+        return {}
+
     def build_modules(self, embedding_dim: int) -> list:
         """Trainable modules the part owns (a projector, loss weights): the module registers them, so they
         are optimised, checkpointed and moved with the model."""

@@ -29,7 +29,7 @@ REPLAY_MODES = ("none", "er", "mix", "sample_er", "pairs_er_mix")
 SAMPLINGS = ("random", "loss_aware")
 # Every key a method block may have: a misspelt one (``rehersal:``) would otherwise train without the part.
 METHOD_KEYS = ("name", "distill", "rehearsal", "fusion", "replay", "memory", "sampling", "sampling_floor",
-               "loss_head", "pr_on", "memory_forward")
+               "loss_head", "pr_on", "memory_forward", "teacher_norm")
 
 
 @dataclass
@@ -44,6 +44,9 @@ class Method:
     loss_head: dict[str, Any] | None = None
     pr_on: str = "current"  # which samples L_PR sees: current (the paper) or all (InCloud's trainer)
     memory_forward: str = "joint"  # one forward pass over current + memory, or one each (separate BatchNorm)
+    # How the frozen teacher's BatchNorm normalises: with its running statistics (eval mode, as the CL-LPR
+    # codebases run it), or with the statistics of the same sub-batches the student normalises by.
+    teacher_norm: str = "running"
 
     @property
     def uses_memory(self) -> bool:
@@ -149,9 +152,13 @@ def build_method(cfg: dict[str, Any]) -> Method:
                           "current and memory clouds) or 'separate' (one each, so BatchNorm normalises each alone).")
     if memory_forward == "separate" and pr_on != "current":
         raise ConfigError(f"{where}: memory_forward=separate needs pr_on=current (L_PR on the current clouds).")
+    teacher_norm = cfg.get("teacher_norm") or "running"
+    if teacher_norm not in ("running", "batch"):
+        raise ConfigError(f"{where}: teacher_norm={teacher_norm!r}: choose 'running' (the teacher's BatchNorm in eval "
+                          "mode) or 'batch' (the statistics of the batch the student normalises by; docs/methods.md).")
     floor = float(cfg.get("sampling_floor", 0.01))
     if floor < 0:
         raise ConfigError(f"{where}: sampling_floor={floor} must be >= 0.")
     return Method(name=name, parts=parts, replay=replay, memory_policy=policy, num_pairs=num_pairs,
                   sampling=sampling, sampling_floor=floor, loss_head=dict(head) if head else None, pr_on=pr_on,
-                  memory_forward=memory_forward)
+                  memory_forward=memory_forward, teacher_norm=teacher_norm)
