@@ -40,7 +40,7 @@ def domain_recall(emb, store: DomainStore, split: str | EvalSet = "test") -> dic
             r = multi_session_recall(emb[idx], ev["positions"][m], ev["runs"][m], ev["is_query"][m], thr)
         else:
             r = single_session_recall(emb[idx], ev["positions"][m], ev["timestamps"][m], thr,
-                                      float(spec["exclusion_s"]))
+                                      float(spec["exclusion_s"]), is_query=ev["is_query"][m])
         per_group[name] = r
     return {
         "recall_at_1": float(np.mean([r["recall_at_1"] for r in per_group.values()])),

@@ -333,6 +333,7 @@ def single_session_recall(
     threshold: float,
     exclusion_s: float = 90.0,
     chunk_size: int = 1024,
+    is_query: Any = None,
 ) -> dict[str, float | int]:
     """MulRan / KITTI single-session (revisit) evaluation of one sequence.
 
@@ -345,9 +346,13 @@ def single_session_recall(
     per query. InCloud's evaluator includes one frame inside the window (an
     off-by-one); this follows the stated rule (docs/datasets.md).
 
+    ``is_query`` (bool per frame, default all) limits which frames may query; every frame
+    stays in the database of later ones (the validation split queries its held-out frames
+    against the whole training sequence).
+
     Returns ``{"recall_at_1", "recall_at_1pct"}`` in percent (``nan`` without
     revisits), ``"num_queries"`` (revisits) and ``"num_candidates"`` (frames past the
-    first ``exclusion_s`` seconds).
+    first ``exclusion_s`` seconds that may query).
     """
     emb = _as_float_matrix(embeddings, "embeddings")
     pos = np.asarray(positions.detach().cpu().numpy() if isinstance(positions, torch.Tensor) else positions,
@@ -362,11 +367,14 @@ def single_session_recall(
                          "must have the same length")
     if not threshold >= 0 or not exclusion_s >= 0:
         raise ValueError(f"threshold ({threshold!r}) and exclusion_s ({exclusion_s!r}) must be >= 0")
+    queries = np.ones(n, bool) if is_query is None else np.asarray(is_query, bool).reshape(-1)
+    if queries.shape[0] != n:
+        raise ValueError(f"is_query has {queries.shape[0]} entries for {n} frames")
     order = np.argsort(ts, kind="stable")
-    ts, pos, emb = ts[order], pos[order], emb[torch.as_tensor(order, device=emb.device)]
+    ts, pos, emb, queries = ts[order], pos[order], emb[torch.as_tensor(order, device=emb.device)], queries[order]
     # database of frame q: the prefix [0, size[q]) of frames older than t_q - exclusion_s
     size = np.searchsorted(ts, ts - exclusion_s, side="left")
-    cand = np.flatnonzero((ts - ts[0] >= exclusion_s) & (size > 0)) if n else np.zeros(0, np.int64)
+    cand = np.flatnonzero((ts - ts[0] >= exclusion_s) & (size > 0) & queries) if n else np.zeros(0, np.int64)
     hits1 = hitspct = revisits = 0
     pos_t = torch.from_numpy(pos)
     with torch.no_grad():

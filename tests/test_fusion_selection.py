@@ -120,8 +120,14 @@ def test_selection_data_are_the_memory_and_the_current_validation_split_only(tin
     past, current = sets
     domain, local = buf.clouds()
     assert set(past.eval_set.idx) == set(tiny_stores[0].train_idx[local[domain == 0]])  # the memory's clouds
-    assert set(current.eval_set.idx) == set(tiny_stores[1].val_idx)  # the validation split of domain 1
-    assert not set(current.eval_set.idx) & set(tiny_stores[1].train_idx)  # no training tuple of domain 1
+    st = tiny_stores[1]
+    assert current.eval_set is not None and set(current.eval_set.idx) == set(st.val_idx)  # domain 1's validation split
+    queries = current.eval_set.idx[current.eval_set.query]
+    assert set(queries) == set(st.held_out) and not set(queries) & set(st.train_idx)  # queries never trained on
+    # Training clouds are only distractors: none lies within the test threshold of a query (the ring).
+    from scipy.spatial.distance import cdist
+
+    assert cdist(st.positions[queries], st.positions[st.train_idx]).min() > st.thresholds.test
     for s in sets:  # never a test query
         st = s.store
         assert not set(s.eval_set.idx) & set(st.eval_idx[st.eval_query])

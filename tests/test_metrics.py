@@ -376,3 +376,29 @@ def test_embedding_collector_sorts_and_dedups():
         m.compute()
     with pytest.raises(ValueError):
         m.update(torch.zeros(3, 2), torch.arange(2))
+
+
+def test_single_session_queries_can_be_limited_while_the_database_stays_whole():
+    from kdfplus_pl.metrics import single_session_recall
+
+    rng = np.random.default_rng(3)
+    n = 120  # two laps of a 60 m circle, a frame every 5 s: every second-lap frame is a revisit
+    a = 2 * np.pi * np.arange(n) / 60
+    pos = np.column_stack([60 * np.cos(a), 60 * np.sin(a)])
+    t = np.arange(n) * 5.0
+    emb = torch.from_numpy(rng.normal(size=(n, 8)).astype(np.float32))
+    everyone = single_session_recall(emb, pos, t, 10.0, 90.0)
+    assert single_session_recall(emb, pos, t, 10.0, 90.0, is_query=np.ones(n, bool)) == everyone
+    some = np.zeros(n, bool)
+    some[70:80] = True
+    limited = single_session_recall(emb, pos, t, 10.0, 90.0, is_query=some)
+    assert limited["num_queries"] == 10 and limited["num_candidates"] == 10
+    # Each of the ten still searches every older frame: the same hits as those rows of the full evaluation.
+    hits = 0
+    for q in range(70, 80):
+        db = np.flatnonzero(t < t[q] - 90.0)
+        geo = np.linalg.norm(pos[db] - pos[q], axis=1)
+        hits += geo[np.argmin(np.linalg.norm(emb[db].numpy() - emb[q].numpy(), axis=1))] <= 10.0
+    assert limited["recall_at_1"] == pytest.approx(100.0 * hits / 10)
+    with pytest.raises(ValueError, match="is_query"):
+        single_session_recall(emb, pos, t, 10.0, 90.0, is_query=some[:5])

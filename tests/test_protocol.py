@@ -92,8 +92,8 @@ def test_results_json_has_a_validation_block_beside_the_test_figures(full_run, t
     assert V != R
     # The validation clouds are held-out training places: none of them trains, none is a test query.
     for st in tiny_stores:
-        assert not set(st.val_idx) & set(st.train_idx)
-        assert not set(st.val_idx) & set(st.eval_idx[st.eval_query])
+        assert not set(st.held_out) & set(st.train_idx)
+        assert not set(st.held_out) & set(st.eval_idx[st.eval_query])
 
 
 def test_one_logger_with_protocol_level_steps(full_run):

@@ -20,7 +20,7 @@ from kdfplus_pl.errors import ConfigError, DataError
 from kdfplus_pl.protocol import domain_recall
 
 from miniatures import write_kitti, write_mulran, write_pnv_benchmark
-from test_real_sources import POINTS, _brute_multi, _brute_single, _domain, _write_legacy, legacy_domain
+from test_real_sources import POINTS, _brute_multi, _domain, _write_legacy, legacy_domain
 
 THR = Thresholds(train_positive=10, train_negative=50, test=25)
 MULTI = {"kind": "multi_session", "groups": ["all"]}
@@ -107,12 +107,14 @@ def _prepare(d, root):
 
 
 def _check_store(store, brute):
-    """Disjoint by distance from training, never a test query, and scored by the test protocol."""
-    _assert_place_disjoint(np.asarray(store.positions), store.train_idx, store.val_idx,
-                           store.thresholds.train_negative)
-    assert not set(store.val_idx) & set(store.eval_idx[store.eval_query])
+    """Held out: disjoint by distance from training, never a test query; scored by the test protocol, the
+    held-out clouds querying the whole training region."""
+    held = store.held_out
+    _assert_place_disjoint(np.asarray(store.positions), store.train_idx, held, store.thresholds.train_negative)
+    assert not set(held) & set(store.eval_idx[store.eval_query])
     counts = store.manifest["counts"]
-    assert counts["val"] == len(store.val_idx) and counts["training_region"] >= counts["train"] + counts["val"]
+    assert counts["val"] == len(held) and counts["training_region"] >= counts["train"] + counts["val"]
+    assert set(store.train_idx) <= set(store.val_idx)  # training clouds are distractors in its database
     assert store.split("val").spec["kind"] == store.evaluation["kind"]
     ev = store.eval_arrays("val")
     emb = torch.from_numpy(np.random.default_rng(0).normal(size=(len(store.val_idx), 8)).astype(np.float32))
@@ -127,8 +129,19 @@ def _multi(emb, ev, m, store):
 
 
 def _single(emb, ev, m, store):
-    return _brute_single(emb, ev["positions"][m], ev["timestamps"][m], store.thresholds.test,
-                         store.split("val").spec["exclusion_s"])
+    """The single-session rule by brute force, queries limited to the held-out frames."""
+    pos, t, queries = ev["positions"][m], ev["timestamps"][m], ev["is_query"][m]
+    thr, exclusion = store.thresholds.test, store.split("val").spec["exclusion_s"]
+    hits = n = 0
+    for q in np.flatnonzero(queries):
+        db = np.flatnonzero(t < t[q] - exclusion)
+        if t[q] - t.min() < exclusion or not len(db):
+            continue
+        geo = np.linalg.norm(pos[db] - pos[q], axis=1)
+        if (geo <= thr).any():
+            n += 1
+            hits += geo[np.argmin(np.linalg.norm(emb[db] - emb[q], axis=1))] <= thr
+    return 100.0 * hits / n
 
 
 def test_oxford_layout_validation(compose_cfg, tmp_path):
@@ -140,7 +153,7 @@ def test_oxford_layout_validation(compose_cfg, tmp_path):
     _check_store(store, _multi)
     centre = np.asarray(info["test_regions"][0])
     inside = (np.abs(store.positions[store.val_idx] - centre) < info["region_half_width"]).all(axis=1)
-    assert not inside.any()  # never in the test regions
+    assert not inside.any()  # never in the test regions, not even its database
     assert not set(store.val_idx) & set(store.eval_idx)  # the training submaps, not the test folder's
 
 
@@ -176,7 +189,7 @@ def test_legacy_pickle_validation(tmp_path):
     d = legacy_domain(tmp_path, paths)
     store = _prepare(d, tmp_path / "s")
     _check_store(store, _multi)
-    assert len(np.unique(store.runs[store.val_idx])) == 3  # each training tuple keeps its run folder
+    assert len(np.unique(store.runs[store.held_out])) == 3  # each training tuple keeps its run folder
 
 
 def test_synthetic_stores_validation(tiny_stores):
@@ -217,7 +230,7 @@ def test_an_old_store_without_a_validation_split_is_rebuilt_not_used(compose_cfg
         DomainStore.open(store.root)
     again = _prepare(d, tmp_path / "s")
     assert again.root == store.root and again.manifest["format_version"] == FORMAT_VERSION
-    assert np.array_equal(again.val_idx, store.val_idx)  # rebuilt, to the same split
+    assert np.array_equal(again.held_out, store.held_out)  # rebuilt, to the same split
 
 
 def test_a_store_without_a_split_says_how_to_get_one(compose_cfg, tiny_stores, tmp_path):

@@ -14,8 +14,8 @@ ends in this one format, so nothing downstream knows where a domain came from:
 ``eval_idx.npy``       indices of the evaluation clouds (databases of every run)
 ``eval_query.npy``     (len(eval_idx),) bool: the evaluation cloud is also a query
 ``eval_group.npy``     (len(eval_idx),) int32: which evaluation set the cloud belongs to
-``val_idx.npy``        indices of the validation clouds (held-out places of the training region)
-``val_query.npy``      (len(val_idx),) bool: the validation cloud is also a query
+``val_idx.npy``        indices of the validation set: the training region's clouds (its database)
+``val_query.npy``      (len(val_idx),) bool: a held-out cloud, a validation query (never trained on)
 ``val_group.npy``      (len(val_idx),) int32: which validation set the cloud belongs to
 ``manifest.json``      source, thresholds, counts, preprocessing, evaluation protocol, sha256s, version
 =====================  ==========================================================
@@ -150,6 +150,11 @@ class DomainStore:
     def has_validation(self) -> bool:
         return len(self.val_idx) > 0
 
+    @property
+    def held_out(self) -> np.ndarray:
+        """The validation split's held-out clouds (its queries): never trained on."""
+        return self.val_idx[self.val_query]
+
     def split(self, name: "str | EvalSet") -> EvalSet:
         """The test set (``"test"``, the published protocol) or the validation split (``"val"``); an
         :class:`EvalSet` of this store (the memory's clouds at a boundary) is returned as it is."""
@@ -213,7 +218,7 @@ class DomainStore:
                                  evaluation, validation, f"domain '{name}'")
         train_mask = split.train_mask
         train_idx = np.flatnonzero(train_mask).astype(np.int64)
-        val_idx = np.flatnonzero(split.val_mask).astype(np.int64)
+        val_idx = np.flatnonzero(split.val_member).astype(np.int64)
         eval_idx = np.flatnonzero(eval_mask).astype(np.int64)
         positives, non_negatives = build_tuples(positions[train_idx], thresholds.train_positive, thresholds.train_negative)
         arrays = {
@@ -230,7 +235,7 @@ class DomainStore:
             "eval_query": np.asarray(query_mask, bool)[eval_idx],
             "eval_group": (np.zeros(n, np.int32) if eval_group is None else np.asarray(eval_group, np.int32))[eval_idx],
             "val_idx": val_idx,
-            "val_query": np.ones(len(val_idx), bool),  # every validation cloud queries (its protocol decides which score)
+            "val_query": split.val_mask[val_idx],
             "val_group": split.val_group[val_idx],
         }
         if len(arrays["eval_group"]) and not (0 <= arrays["eval_group"].min() and
@@ -265,7 +270,8 @@ class DomainStore:
                 "train_with_positives": int((positives.counts() > 0).sum()),
                 "eval": int(len(eval_idx)),
                 "eval_queries": int(arrays["eval_query"].sum()),
-                "val": int(len(val_idx)),
+                "val": int(split.val_mask.sum()),
+                "val_database": int(len(val_idx)),
                 "val_ring": int(split.info["ring"]),
                 "training_region": int(split.info["training_region"]),
             },
@@ -404,10 +410,12 @@ class DomainStore:
         from scipy.spatial import cKDTree
 
         es = self.split(split)
-        rows = es.idx[es.group == group]
+        members = es.group == group
+        rows = es.idx[members]
         t = np.asarray(self.timestamps[rows], dtype=np.float64)
         order = np.argsort(t, kind="stable")
         t, pos = t[order], np.asarray(self.positions[rows], dtype=np.float64)[order]  # float64 as metrics.py
+        queries = es.query[members][order]
         # Frame q's database is the prefix [0, size[q)) of frames more than exclusion_s older (metrics.py).
         size = np.searchsorted(t, t - float(es.spec["exclusion_s"]), side="left")
         # All close pairs at once, as in multi_session_truth_count; in time order a < b, and only the later
@@ -415,7 +423,7 @@ class DomainStore:
         pairs = cKDTree(pos).query_pairs(self.thresholds.test, output_type="ndarray")
         revisit = np.zeros(len(rows), dtype=bool)
         revisit[pairs[pairs[:, 0] < size[pairs[:, 1]], 1]] = True
-        return int(revisit.sum())
+        return int((revisit & queries).sum())
 
     def multi_session_truth_count(self, group: int, split: str = "test") -> int:
         """Multi-session: how many queries of evaluation set ``group`` have a true match in another run."""

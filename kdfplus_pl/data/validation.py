@@ -14,9 +14,12 @@ The rule (docs/datasets.md, "The validation split"):
 * **Ring.** A training cloud within ``thresholds.train_negative`` of any validation cloud is neither
   training nor validation, as the ring around the test regions is: no validation cloud is a
   training positive or a non-negative of a training cloud.
-* **Protocol.** Validation is scored as test is: multi-session (every ordered pair of runs, every
-  validation cloud a query) or single-session (revisits within one sequence, database older than
-  ``exclusion_s``; one set per sequence, sequences without a revisit in the regions are not scored).
+* **Protocol.** Validation is scored as test is, the held-out clouds querying a database of every
+  cloud of the training region (as a test query searches a whole run): multi-session (every ordered
+  pair of runs, true matches within ``thresholds.test``) or single-session (revisits within one
+  sequence, database older than ``exclusion_s``; one set per sequence with a revisit in the regions).
+  The ring keeps training clouds beyond ``train_negative`` of every held-out cloud, so they are
+  distractors in the database and never true matches.
 
 Clouds outside the training region (test regions, test-only runs or sequences) are never validation.
 """
@@ -70,8 +73,9 @@ class ValidationSplit:
     """What :func:`carve_validation` returns: the new training mask and the validation set."""
 
     train_mask: np.ndarray  # (N,) bool: the training clouds left after the regions and their rings
-    val_mask: np.ndarray  # (N,) bool: the scored validation clouds
-    val_group: np.ndarray  # (N,) int32: the validation set of each cloud (0 outside)
+    val_mask: np.ndarray  # (N,) bool: the held-out clouds, the validation queries
+    val_member: np.ndarray  # (N,) bool: the validation evaluation set (queries and their database)
+    val_group: np.ndarray  # (N,) int32: the validation set of each member (0 outside)
     evaluation: dict[str, Any]  # kind, groups (and exclusion_s), as the store's ``evaluation``
     info: dict[str, Any]  # centres, radii and counts, for the manifest
 
@@ -113,7 +117,8 @@ def carve_validation(positions: np.ndarray, runs: np.ndarray, timestamps: np.nda
         val_eval["exclusion_s"] = exclusion
     train = np.flatnonzero(train_mask)
     target = int(round(float(spec.fraction) * len(train)))
-    none = ValidationSplit(np.asarray(train_mask, bool).copy(), np.zeros(n, bool), np.zeros(n, np.int32), val_eval,
+    none = ValidationSplit(np.asarray(train_mask, bool).copy(), np.zeros(n, bool), np.zeros(n, bool),
+                           np.zeros(n, np.int32), val_eval,
                            {"centres": [], "radii_m": [], "ring": 0, "training_region": int(len(train))})
     if target == 0:
         return none
@@ -156,30 +161,33 @@ def carve_validation(positions: np.ndarray, runs: np.ndarray, timestamps: np.nda
                         f"{np.round(centres, 2).tolist()}) holds no query with a true match. {fix}")
     out_train = np.zeros(n, bool)
     out_train[train[~val & ~ring]] = True
-    val_mask = np.zeros(n, bool)
-    val_group = np.zeros(n, np.int32)
-    for g, (_, members) in enumerate(groups):
-        val_mask[train[members]] = True
+    val_mask, val_member, val_group = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, np.int32)
+    for g, (_, members, queries) in enumerate(groups):
+        val_member[train[members]] = True
+        val_mask[train[queries]] = True
         val_group[train[members]] = g
-    val_eval["groups"] = [name for name, _ in groups]
+    val_eval["groups"] = [name for name, _, _ in groups]
     info = {"centres": centres, "radii_m": radii, "ring": int(ring.sum()), "training_region": int(len(train)),
             "unscored": int(val.sum() - scored)}
-    return ValidationSplit(out_train, val_mask, val_group, val_eval, info)
+    return ValidationSplit(out_train, val_mask, val_member, val_group, val_eval, info)
 
 
-def _scored_sets(pos, run, time, val, kind, threshold, exclusion) -> tuple[int, list[tuple[str, np.ndarray]]]:
-    """The validation sets and their members (indices into the training clouds).
+def _scored_sets(pos, run, time, val, kind, threshold, exclusion):
+    """The validation sets: (name, members, queries), indices into the training region's clouds.
 
-    Multi-session: one set of every validation cloud (queries are every cloud that has a match in
-    another run). Single-session: one set per sequence that has a revisit inside the regions.
+    The held-out clouds query a database of the whole training region (every run's clouds, for
+    multi-session; the sequence's own frames, for single-session). Multi-session: one set. Single-
+    session: one set per sequence with a held-out revisit. Returns the scored query count and the sets.
     """
-    idx = np.flatnonzero(val)
+    held = np.flatnonzero(val)
     if kind == "multi_session":
-        ok = matched_clouds(pos[idx], run[idx], time[idx], kind, threshold, exclusion).any()
-        return (len(idx), [("val", idx)]) if ok else (0, [])
+        every = np.arange(len(pos))
+        ok = (matched_clouds(pos, run, time, kind, threshold, exclusion) & val).any()
+        return (len(held), [("val", every, held)]) if ok else (0, [])
     groups = []
-    for r in np.unique(run[idx]):
-        members = idx[run[idx] == r]
-        if matched_clouds(pos[members], run[members], time[members], kind, threshold, exclusion).any():
-            groups.append((f"run{int(r)}", members))
-    return sum(len(m) for _, m in groups), groups
+    for r in np.unique(run[held]):
+        members = np.flatnonzero(run == r)
+        revisit = matched_clouds(pos[members], run[members], time[members], kind, threshold, exclusion)
+        if (revisit & val[members]).any():
+            groups.append((f"run{int(r)}", members, members[val[members]]))
+    return sum(len(q) for _, _, q in groups), groups
