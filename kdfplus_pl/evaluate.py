@@ -11,7 +11,8 @@ from kdfplus_pl.checkpoints import load_checked
 from kdfplus_pl.config import domain_configs
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.errors import DataError
-from kdfplus_pl.protocol import build_module, eval_splits, evaluate_domain, resolve_run_dir
+from kdfplus_pl.evaluation import evaluate_splits
+from kdfplus_pl.protocol import build_module, eval_splits, resolve_run_dir
 
 
 def evaluate_run(cfg: DictConfig) -> dict[str, dict[str, Any]]:
@@ -38,10 +39,8 @@ def evaluate_run(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     scores: dict[str, dict[str, Any]] = {}
     for d in domain_configs(cfg):
         store = prepare_domain(d, cfg.data)
-        for split in eval_splits(cfg):
-            if split == "val" and not store.has_validation:
-                continue
-            res = evaluate_domain(module, store, cfg.eval.batch_size, progress=True, split=split)
+        splits = [s for s in eval_splits(cfg) if s == "test" or store.has_validation]
+        for split, res in evaluate_splits(module, store, cfg.eval.batch_size, True, splits).items():
             # The test figures at the domain's top level, as before; the validation split's under "val".
             if split == "test":
                 scores.setdefault(store.name, {}).update(res)

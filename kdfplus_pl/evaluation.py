@@ -60,6 +60,22 @@ def evaluate_domain(module, store: DomainStore, batch_size: int, progress: bool,
     return domain_recall(emb, store, split)
 
 
+def evaluate_splits(module, store: DomainStore, batch_size: int, progress: bool,
+                    splits: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Several splits of one domain (``"test"``, ``"val"``) from one embedding pass over their union:
+    a cloud in both (every training-region cloud is in the embedded benchmark's test database) is
+    embedded once."""
+    sets = [store.split(s) for s in splits]
+    if len(sets) == 1:
+        return {splits[0]: evaluate_domain(module, store, batch_size, progress, sets[0])}
+    union = np.unique(np.concatenate([es.idx for es in sets]))
+    every = EvalSet("union", union, np.ones(len(union), bool), np.zeros(len(union), np.int32), store.evaluation)
+    loader = DomainDataModule(store, 0, eval_batch_size=batch_size).eval_dataloader(every)
+    emb = module.embed(loader, progress=progress, desc=f"evaluating {store.name} ({' + '.join(splits)})")
+    return {name: domain_recall(emb[torch.as_tensor(np.searchsorted(union, es.idx))], store, es)
+            for name, es in zip(splits, sets)}
+
+
 @dataclass(frozen=True)
 class SelectionSet:
     """One domain's clouds a boundary choice may score: the current domain's validation split, or a

@@ -37,7 +37,7 @@ from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.data.store import DomainStore
 from kdfplus_pl.data.memory_data import MemoryDataset
 from kdfplus_pl.errors import ConfigError
-from kdfplus_pl.evaluation import boundary_selection, domain_recall, evaluate_domain  # noqa: F401 (re-exported)
+from kdfplus_pl.evaluation import boundary_selection, domain_recall, evaluate_domain, evaluate_splits  # noqa: F401
 from kdfplus_pl.memory.buffer import MemoryBuffer
 from kdfplus_pl.memory.policies import equal_shares
 from kdfplus_pl.methods.compose import build_method
@@ -292,8 +292,9 @@ class _State:
     step_offset: int = 0
     batch_history: dict[str, list[int]] = field(default_factory=dict)
     nonfinite_steps: int = 0
-    # Seconds spent scoring each split (embedding and retrieval): what the validation split costs a run.
-    eval_seconds: dict[str, float] = field(default_factory=lambda: {"test": 0.0, "val": 0.0})  # training steps skipped for a NaN / infinite loss
+    # Seconds spent evaluating (embedding and retrieval, every split): benchmarks/validation_cost.py compares
+    # a run with eval.split=both against one with test only.
+    eval_seconds: float = 0.0  # training steps skipped for a NaN / infinite loss
     # The checkpoint a resume found for the interrupted domain (checked once: reading and hashing a
     # large checkpoint takes about a second); not saved.
     resume_found: dict[int, Path | None] = field(default_factory=dict)
@@ -326,7 +327,7 @@ class _State:
         self.step_offset = int(ckpt["step_offset"])
         self.batch_history = ckpt.get("batch_history", {})
         self.nonfinite_steps = int(ckpt.get("nonfinite_steps", 0))
-        self.eval_seconds = {**self.eval_seconds, **(ckpt.get("eval_seconds") or {})}
+        self.eval_seconds = float(ckpt.get("eval_seconds") or 0.0)
         val = ckpt.get("val") or {}
         for scores, saved in ((self.test, ckpt), (self.val, val)):
             if "recall_at_1" in saved:
@@ -391,12 +392,12 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
         print(f"[kdfplus] resuming after step {completed + 1}/{T} ({names[completed]}) from {run_dir}", flush=True)
     elif cfg.eval.untrained:
         # The initial network's scores: the floor that training must lift (docs/choices.md).
+        untrained = [_timed_eval(state, module, st, cfg, progress_bar) for st in stores]
         for split in eval_splits(cfg):
             if split == "val" and not any(st.has_validation for st in stores):
                 continue  # eval.split=both on stores prepared without one (validation.fraction=0)
             scores = getattr(state, split)
-            scores.untrained = [float(_timed_eval(state, module, st, cfg, progress_bar, split)["recall_at_1"])
-                                if split == "test" or st.has_validation else None for st in stores]
+            scores.untrained = [float(u[split]["recall_at_1"]) if split in u else None for u in untrained]
             print(f"[kdfplus] untrained R@1 ({_SPLIT_LABEL[split]}): " + ", ".join(
                 f"{n}={_num(u)}" for n, u in zip(names, scores.untrained)), flush=True)
 
@@ -507,12 +508,8 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     for part in module.parts:
         part.on_domain_end(module, trainer, t)
     eval_domains = range(T) if cfg.eval.all_domains or joint else range(t + 1)
-    splits = eval_splits(cfg)
     for e in eval_domains:
-        for split in splits:
-            if split == "val" and not stores[e].has_validation:
-                continue  # eval.split=both on a store prepared without one (validation.fraction=0)
-            res = _timed_eval(state, module, stores[e], cfg, progress_bar, split)
+        for split, res in _timed_eval(state, module, stores[e], cfg, progress_bar).items():
             getattr(state, split).record(t, e, names[e], res)
             if len(res["per_group"]) > 1:
                 print(f"[kdfplus]   {names[e]} ({_SPLIT_LABEL[split]}): " +
@@ -554,10 +551,12 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
 _SPLIT_LABEL = {"test": "test", "val": "validation"}
 
 
-def _timed_eval(state: _State, module, store: DomainStore, cfg: DictConfig, progress: bool, split: str) -> dict:
+def _timed_eval(state: _State, module, store: DomainStore, cfg: DictConfig, progress: bool) -> dict[str, dict]:
+    """The splits ``eval.split`` names that this store has, from one embedding pass (evaluate_splits)."""
+    splits = [s for s in eval_splits(cfg) if s == "test" or store.has_validation]
     t0 = time.perf_counter()
-    res = evaluate_domain(module, store, cfg.eval.batch_size, progress, split)
-    state.eval_seconds[split] += time.perf_counter() - t0
+    res = evaluate_splits(module, store, cfg.eval.batch_size, progress, splits)
+    state.eval_seconds += time.perf_counter() - t0
     return res
 
 

@@ -213,13 +213,13 @@ def test_boundary_order_fuse_evaluate_select(compose_cfg, tiny_stores, tmp_path,
     from kdfplus_pl.methods.fusion import KnowledgeFusion
 
     calls = []
-    orig_fuse, orig_eval, orig_mem = KnowledgeFusion.on_domain_end, protocol.evaluate_domain, MemoryUpdate.on_domain_end
+    orig_fuse, orig_eval, orig_mem = KnowledgeFusion.on_domain_end, protocol.evaluate_splits, MemoryUpdate.on_domain_end
     monkeypatch.setattr(KnowledgeFusion, "on_domain_end", lambda self, *a: (calls.append("fuse"), orig_fuse(self, *a))[1])
-    monkeypatch.setattr(protocol, "evaluate_domain", lambda *a, **k: (calls.append("eval"), orig_eval(*a, **k))[1])
+    monkeypatch.setattr(protocol, "evaluate_splits", lambda *a, **k: (calls.append("eval"), orig_eval(*a, **k))[1])
     monkeypatch.setattr(MemoryUpdate, "on_domain_end", lambda self, *a: (calls.append("select"), orig_mem(self, *a))[1])
     run(compose_cfg(f"output.root={tmp_path}", "method=kdf_plus", *TINY_MEM, "protocol.stop_after=2", "eval.untrained=false"))
-    # Each seen domain is scored on its test set and its validation split between the fusion and the memory.
-    assert calls == ["fuse", "eval", "eval", "select", "fuse", "eval", "eval", "eval", "eval", "select"]
+    # Each seen domain is scored (test set and validation split, one embedding pass) between fusion and memory.
+    assert calls == ["fuse", "eval", "select", "fuse", "eval", "eval", "select"]
 
 
 def test_kdf_plus_protocol_end_to_end(compose_cfg, tiny_stores, tmp_path):
