@@ -363,3 +363,57 @@ def test_river_gives_no_ground_returns(river, sensor, monkeypatch):
     xy = np.column_stack([pose[0] + pts[:, 0] * c - pts[:, 1] * s_, pose[1] + pts[:, 0] * s_ + pts[:, 1] * c])
     on_ground = np.abs(pts[:, 2] + spec.height) < 0.02
     assert on_ground.sum() > 100 and not inner.water(xy[on_ground]).any()
+
+
+# ---------------------------------------------------------------- look-alike stretches
+def _boxes_in(world, start, length):
+    """(lateral offset, height) of the boxes whose centre lies in [start, start + length) of the loop."""
+    rows = np.concatenate([r for r, _ in world.boxes])
+    s, lat = world.route_coordinates(rows[:, :2])
+    sel = np.mod(s - start, world.route.length) < length
+    return np.column_stack([lat[sel], rows[sel, 7] - rows[sel, 6]])
+
+
+def test_repeated_stretches_copy_one_stretch_alike_and_leave_the_rest():
+    from kdfplus_pl.sim.worlds import make_world
+
+    def world():
+        return make_world("suburb", 1000.0, np.random.default_rng([1, 12345]))
+
+    plain, w = world(), world()
+    pairs = w.repeat_stretches(np.random.default_rng(0), share=0.3, length=60.0, jitter=0.0)
+    assert len(pairs) == 5 and all(src == pairs[0][0] for src, _ in pairs)
+    src = pairs[0][0]
+    source = np.sort(_boxes_in(w, src, 60.0), axis=0)
+    for _, target in pairs:  # without jitter each copy is the source stretch, carried along the road
+        assert np.allclose(np.sort(_boxes_in(w, target, 60.0), axis=0), source, atol=1e-3)
+    # Away from the copies (and from a margin where a copy's objects may reach) nothing moved.
+    s, _ = plain.route_coordinates(np.concatenate([r for r, _ in plain.boxes])[:, :2])
+    far = np.ones(len(s), bool)
+    for _, t in pairs:
+        far &= np.mod(s - t + 20, 1000.0) >= 100.0
+    old = np.concatenate([r for r, _ in plain.boxes])[far]
+    new = np.concatenate([r for r, _ in w.boxes])
+    assert all((np.abs(new - row).max(axis=1) < 1e-6).any() for row in old)
+    # Each copied tree is a tree of its own, its trunk and crown under one id.
+    trunk_ids = np.concatenate([ids for _, ids in w.cylinders])
+    crown_ids = np.concatenate([ids for _, ids in w.crowns])
+    assert set(crown_ids[crown_ids >= 0]) <= set(trunk_ids[trunk_ids >= 0])
+    assert w._trees == len(set(trunk_ids[trunk_ids >= 0])) == (trunk_ids >= 0).sum()  # one id a trunk
+    # With jitter the copies are alike, not equal; the draw is deterministic.
+    a, b = world(), world()
+    a.repeat_stretches(np.random.default_rng(0), 0.3, 60.0, jitter=1.5)
+    b.repeat_stretches(np.random.default_rng(0), 0.3, 60.0, jitter=1.5)
+    first = _boxes_in(a, pairs[0][1], 60.0)
+    assert np.array_equal(first, _boxes_in(b, pairs[0][1], 60.0))
+    assert len(first) <= len(source) and not np.allclose(np.sort(first, axis=0)[:, 1], source[: len(first), 1])
+
+
+def test_no_repeat_share_leaves_the_generator_as_it_was():
+    from kdfplus_pl.data.sources.synthetic import SyntheticSource
+
+    a = SyntheticSource("suburb", "velodyne32", preset="tiny", seed=4).world()
+    b = SyntheticSource("suburb", "velodyne32", preset="tiny", seed=4, repeat_share=0.0, repeat_length=20.0).world()
+    assert all(np.array_equal(x, y) for (x, _), (y, _) in zip(a.boxes, b.boxes))
+    c = SyntheticSource("suburb", "velodyne32", preset="tiny", seed=4, repeat_share=0.3).world()
+    assert any(len(x) != len(y) or not np.array_equal(x, y) for (x, _), (y, _) in zip(a.boxes, c.boxes))

@@ -144,6 +144,93 @@ class World:
         rows = np.stack([centre[:, 0], centre[:, 1], rz * 0.8, r, rz, np.full(n, 0.35)], 1)
         self.crowns.append((rows.astype(np.float32), np.full(n, -1)))
 
+    # ------------------------------------------------------------- look-alike stretches
+    def route_coordinates(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Arc-length s and signed lateral offset (left +) of world points (N, 2) from the nearest road point."""
+        from scipy.spatial import cKDTree
+
+        _, i = cKDTree(self.route.points).query(np.asarray(xy, np.float64))
+        _, tangent, normal = self.route.frame(self.route.arc[i])
+        d = np.asarray(xy, np.float64) - self.route.points[i]
+        s = self.route.arc[i] + (d * tangent).sum(1)
+        return np.mod(s, self.route.length), (d * normal).sum(1)
+
+    def repeat_stretches(self, rng: np.random.Generator, share: float, length: float,
+                         jitter: float = 0.0) -> list[tuple[float, float]]:
+        """Rebuild ``share`` of the loop as copies of one stretch of ``length`` metres: look-alike places.
+
+        Every primitive of a target stretch is replaced by the source stretch's, carried along the road by
+        arc length (its lateral offset and its yaw relative to the road kept). ``jitter`` (metres) makes
+        each copy alike rather than equal, as one builder's rows of houses are: every copied object moves by
+        N(0, jitter) along and across the road, its height scales by U(1 - 0.1 jitter, 1 + 0.1 jitter), and
+        it is left out with probability 0.1 jitter. Returns the (source, target) arc-lengths of each copy."""
+        L = self.route.length
+        n = int(round(share * L / length))
+        if n <= 0:
+            return []
+        n = min(n, int(L // length) - 1)  # the source and its copies must not overlap
+        src = float(rng.uniform(0, L))
+        # The copies spread evenly over the rest of the loop (one stretch after another when share is high).
+        gap = (L - length) / n
+        pairs = [(src, float((src + length + k * gap) % L)) for k in range(n)]
+
+        def replaced(rows: np.ndarray, yaw: bool) -> tuple[np.ndarray, np.ndarray]:
+            """The rows outside every target stretch, then the copies; and which source row each came from."""
+            s, lat = self.route_coordinates(rows[:, :2])
+            keep = np.ones(len(rows), bool)
+            for _, t in pairs:
+                keep &= np.mod(s - t, L) >= length
+            parts, origin = [rows[keep]], [np.flatnonzero(keep)]
+            for s0, t in pairs:
+                sel = np.flatnonzero(np.mod(s - s0, L) < length)
+                sel = sel[rng.random(len(sel)) >= min(0.1 * jitter, 0.5)]
+                moved = self._carry(rows[sel], s[sel] + rng.normal(0, jitter, len(sel)),
+                                    lat[sel] + rng.normal(0, jitter, len(sel)), t - s0, yaw)
+                if moved.shape[1] in (8, 5):  # boxes and cylinders: the height above their base (crowns keep theirs)
+                    z0, z1 = (6, 7) if moved.shape[1] == 8 else (3, 4)
+                    scale = rng.uniform(1 - 0.1 * jitter, 1 + 0.1 * jitter, len(sel))
+                    moved[:, z1] = moved[:, z0] + (moved[:, z1] - moved[:, z0]) * scale
+                parts.append(moved)
+                origin.append(sel)
+            return np.concatenate(parts).astype(np.float32), np.concatenate(origin)
+
+        self.boxes = [(replaced(rows, yaw=True)[0], kind) for rows, kind in self.boxes]
+        for attr in ("cylinders", "crowns"):  # rows keep their tree ids (a copy's, renumbered below)
+            lists = []
+            for rows, ids in getattr(self, attr):
+                new_rows, origin = replaced(rows, yaw=False)
+                lists.append((new_rows, ids[origin]))
+            setattr(self, attr, lists)
+        self._renumber_trees()
+        return pairs
+
+    def _carry(self, rows: np.ndarray, s: np.ndarray, lateral: np.ndarray, shift: float, yaw: bool) -> np.ndarray:
+        """Rows moved ``shift`` metres along the road, same lateral offset; boxes keep their yaw to the road."""
+        pos, tangent, normal = self.route.frame(s + shift)
+        out = rows.copy()
+        out[:, :2] = pos + normal * lateral[:, None]
+        if yaw:
+            _, before, _ = self.route.frame(s)
+            turn = np.arctan2(tangent[:, 1], tangent[:, 0]) - np.arctan2(before[:, 1], before[:, 0])
+            c, si = np.cos(turn), np.sin(turn)
+            out[:, 2], out[:, 3] = c * rows[:, 2] - si * rows[:, 3], si * rows[:, 2] + c * rows[:, 3]
+        return out
+
+    def _renumber_trees(self) -> None:
+        """Every tree (its trunk and its crown, which share an id and a centre) gets an id of its own, copies
+        included, so World.scene fells each on its own."""
+        fresh: dict[tuple[int, float, float], int] = {}
+
+        def renumber(rows: np.ndarray, ids: np.ndarray) -> np.ndarray:
+            new = np.full(len(ids), -1)
+            for j in np.flatnonzero(ids >= 0):
+                new[j] = fresh.setdefault((int(ids[j]), float(rows[j, 0]), float(rows[j, 1])), len(fresh))
+            return new
+
+        self.cylinders = [(rows, renumber(rows, ids)) for rows, ids in self.cylinders]
+        self.crowns = [(rows, renumber(rows, ids)) for rows, ids in self.crowns]
+        self._trees = len(fresh)
+
     # ------------------------------------------------------------------ water
     def water(self, xy: np.ndarray) -> np.ndarray:
         """True where world points (N, 2) lie on the river (outer side, within the band and arc)."""

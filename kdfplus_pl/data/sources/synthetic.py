@@ -55,8 +55,12 @@ GENERATOR_VERSION = 2
 #   reverse_fraction share of the loop that stretch covers
 #   ray_scale       rays per scan relative to the sensor's pattern (1 = >= 16k rays)
 #   mount_yaw       degrees the sensor is turned about the vertical on its vehicle (0: x forward)
+#   repeat_share    share of the loop rebuilt as copies of one stretch (look-alike places; World.repeat_stretches)
+#   repeat_length   metres of that stretch
+#   repeat_jitter   metres each copied object moves (heights and presence vary with it): alike, not equal
 _KNOBS = {"scene_change": 0.5, "lateral_offset": 0.5, "heading_noise": 2.0, "reverse_every": 4,
-          "reverse_fraction": 0.2, "ray_scale": 1.0, "mount_yaw": 0.0}
+          "reverse_fraction": 0.2, "ray_scale": 1.0, "mount_yaw": 0.0, "repeat_share": 0.0, "repeat_length": 60.0,
+          "repeat_jitter": 1.5}
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {"traversals": 3, "scans_per_traversal": 48, "route_length": 400.0, "test_regions": 2,
              **_KNOBS, "reverse_every": 3, "ray_scale": 0.25},
@@ -109,8 +113,12 @@ class SyntheticSource:
 
     # ---------------------------------------------------------------- layout
     def world(self) -> World:
-        return make_world(self.names["world"], float(self.sizes["route_length"]),
-                          np.random.default_rng([self.seed, 12345]))
+        world = make_world(self.names["world"], float(self.sizes["route_length"]),
+                           np.random.default_rng([self.seed, 12345]))
+        if float(self.sizes["repeat_share"]) > 0:  # its own generator: without copies the world is unchanged
+            world.repeat_stretches(np.random.default_rng([self.seed, 31337]), float(self.sizes["repeat_share"]),
+                                   float(self.sizes["repeat_length"]), float(self.sizes["repeat_jitter"]))
+        return world
 
     def trajectory(self, world: World, t: int) -> dict[str, np.ndarray]:
         """Scan poses of traversal ``t``: arc-length, position (n, 2), heading (n,), lateral (n,), reversed (n,)."""
