@@ -280,6 +280,17 @@ class Scores:
     def evaluated(self) -> bool:
         return any(v is not None for row in [*self.R, self.untrained or []] for v in row)
 
+    def state_dict(self) -> dict[str, Any]:
+        return {"recall_at_1": self.R, "recall_at_1pct": self.R1pct, "untrained_recall_at_1": self.untrained,
+                "per_group": self.per_group}
+
+    def load_state_dict(self, saved: dict[str, Any]) -> None:
+        """A split's saved figures; a split the checkpoint lacks (no validation split then) stays empty."""
+        if "recall_at_1" in saved:
+            self.R, self.R1pct = saved["recall_at_1"], saved["recall_at_1pct"]
+        self.untrained = saved.get("untrained_recall_at_1")
+        self.per_group = saved.get("per_group", {})
+
 
 @dataclass
 class _State:
@@ -291,10 +302,10 @@ class _State:
     done: int = -1
     step_offset: int = 0
     batch_history: dict[str, list[int]] = field(default_factory=dict)
-    nonfinite_steps: int = 0
+    nonfinite_steps: int = 0  # training steps skipped for a NaN / infinite loss
     # Seconds spent evaluating (embedding and retrieval, every split): benchmarks/validation_cost.py compares
     # a run with eval.split=both against one with test only.
-    eval_seconds: float = 0.0  # training steps skipped for a NaN / infinite loss
+    eval_seconds: float = 0.0
     # The checkpoint a resume found for the interrupted domain (checked once: reading and hashing a
     # large checkpoint takes about a second); not saved.
     resume_found: dict[int, Path | None] = field(default_factory=dict)
@@ -305,14 +316,10 @@ class _State:
             "module": module.student_state_dict(),
             "memory": buffer.state_dict() if buffer is not None else None,
             "parts": [p.state_dict() for p in module.parts],
-            "recall_at_1": self.test.R,
-            "recall_at_1pct": self.test.R1pct,
+            **self.test.state_dict(),  # the test figures at the top level, as before the validation split
+            "val": self.val.state_dict(),
             "step_offset": self.step_offset,
             "batch_history": self.batch_history,
-            "untrained_recall_at_1": self.test.untrained,
-            "per_group": self.test.per_group,
-            "val": {"recall_at_1": self.val.R, "recall_at_1pct": self.val.R1pct,
-                    "untrained_recall_at_1": self.val.untrained, "per_group": self.val.per_group},
             "nonfinite_steps": self.nonfinite_steps,
             "eval_seconds": self.eval_seconds,
         }
@@ -328,12 +335,8 @@ class _State:
         self.batch_history = ckpt.get("batch_history", {})
         self.nonfinite_steps = int(ckpt.get("nonfinite_steps", 0))
         self.eval_seconds = float(ckpt.get("eval_seconds") or 0.0)
-        val = ckpt.get("val") or {}
-        for scores, saved in ((self.test, ckpt), (self.val, val)):
-            if "recall_at_1" in saved:
-                scores.R, scores.R1pct = saved["recall_at_1"], saved["recall_at_1pct"]
-            scores.untrained = saved.get("untrained_recall_at_1")
-            scores.per_group = saved.get("per_group", {})
+        self.test.load_state_dict(ckpt)
+        self.val.load_state_dict(ckpt.get("val") or {})
 
 
 def run(cfg: DictConfig, on_step: Callable[[int, dict[str, list]], None] | None = None) -> dict[str, Any]:
