@@ -2,8 +2,9 @@
 
     python benchmarks/calibration.py RUN_DIR [RUN_DIR ...] [--joint JOINT_RUN_DIR ...]
 
-RUN_DIRs are sequential fine-tuning runs (one per seed) of ``experiment=demo``;
-JOINT_RUN_DIRs the joint-training runs (``protocol.mode=joint``). Prints, per
+RUN_DIRs are sequential fine-tuning runs (one per seed) of ``experiment=demo`` or ``results``;
+JOINT_RUN_DIRs the joint-training runs (``protocol.mode=joint``). ``--split val`` reads the
+validation split's figures (what the benchmark is calibrated on), ``test`` (default) the test sets'. Prints, per
 domain, mean ± std over the runs of: the untrained network's Recall@1, R@1
 right after training on the domain (R[t][t]), R@1 at the end (R[T][t]), the
 drop, the joint upper bound; then mR@1 and Forgetting; then the collapse
@@ -21,8 +22,15 @@ from pathlib import Path
 import numpy as np
 
 
+SPLIT = "test"
+
+
 def _load(run: Path) -> dict:
-    return json.loads((run / "results.json").read_text())
+    """A run's results; with ``--split val`` its validation figures where the test ones are."""
+    r = json.loads((run / "results.json").read_text())
+    if SPLIT == "val":
+        r = {**r, **{k: r["val"][k] for k in ("recall_at_1", "mean_recall_at_1", "forgetting", "untrained_recall_at_1")}}
+    return r
 
 
 def _last_epoch_stats(run: Path, T: int) -> tuple[list[float], list[float]]:
@@ -77,6 +85,12 @@ def table(runs: list[Path], joint: list[Path]) -> str:
         f"mR@1 {_ms([r['mean_recall_at_1'] for r in res])}, Forgetting {_ms([r['forgetting'] for r in res])}; "
         f"joint mR@1 {_ms(joint_R.mean(axis=1))}; untrained mean {_ms(untrained.mean(axis=1))}.",
         f"Wall time per run: {_ms([r.get('wall_time_s', np.nan) for r in res])} s.",
+        "",
+        "Probe row (docs/benchmark.md): fine-tuning F " + _ms([r["forgetting"] for r in res]) +
+        "; joint − fine-tuning " + (_ms([joint_R.mean() - r["mean_recall_at_1"] for r in res]) if joint else "–") +
+        "; own-domain R@1 (lowest domain) " + _ms(np.nanmin(np.nanmean(R[:, range(T), range(T)], axis=0, keepdims=True), axis=1)) +
+        "; trained own-domain minus untrained (smallest) " +
+        _ms([np.nanmin(np.diagonal(R[k]) - untrained[k]) for k in range(len(res))]) + ".",
     ]
     return "\n".join(lines)
 
@@ -85,7 +99,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--joint", nargs="*", type=Path, default=[])
+    ap.add_argument("--split", choices=("test", "val"), default="test")
     args = ap.parse_args()
+    global SPLIT
+    SPLIT = args.split
     print(table(args.runs, args.joint))
 
 
