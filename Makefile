@@ -17,7 +17,7 @@ RESULT_SEEDS     ?= 0 1 2
 # other two; docs/results.md has the wall times);
 # `make results RESULT_BACKBONES="pointnetvlad_small minkloc3d_small"` skips it.
 RESULT_BACKBONES ?= pointnetvlad_small minkloc3d_small casspr_small
-RESULT_ABLATIONS ?= kdf_plus_random_sampling kdf_plus_no_rehearsal kdf_plus_mix kdf_plus_max_replacement
+RESULT_ABLATIONS ?= kdf_plus_random_sampling kdf_plus_no_rehearsal kdf_plus_mix kdf_plus_max_replacement kdf_plus_no_fusion kdf_plus_auto_fusion
 # Table V's backbone: MinkLoc3D as in the paper, at the results scale; docs/results.md has it on both
 # minkloc3d_small and pointnetvlad_small (`make results ABLATION_BACKBONE=pointnetvlad_small`).
 ABLATION_BACKBONE ?= minkloc3d_small
