@@ -9,9 +9,17 @@ here=$(cd "$(dirname "$0")/.." && pwd)
 tree=$here/.worktrees/$commit
 [ -d "$tree" ] || git -C "$here" worktree add --detach "$tree" "$commit" >/dev/null
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 WANDB_MODE=disabled PYTHONPATH=$tree
+log_name() {  # method, backbone, seed and a digest of the whole line: short enough for any file system
+  local words=" $1 "
+  local m b s
+  m=$(echo "$words" | grep -o ' method=[^ ]*' | head -1 | cut -d= -f2)
+  b=$(echo "$words" | grep -o ' backbone=[^ ]*' | head -1 | cut -d= -f2)
+  s=$(echo "$words" | grep -o ' seed=[^ ]*' | head -1 | cut -d= -f2)
+  echo "${m:-run}-${b:-default}-seed${s:-0}-$(echo "$1" | sha1sum | cut -c1-10)"
+}
 run() {
   grep -qxF -- "$1" "$queue.done" 2>/dev/null && return 0
-  (cd "$tree" && "$here/.venv/bin/kdfplus-train" $1 output.root="$out" data.root="$here/data_cache" logger=csv > "$out/logs/$(echo "$1" | tr ' /=' '_:-').log" 2>&1) \
+  (cd "$tree" && "$here/.venv/bin/kdfplus-train" $1 output.root="$out" data.root="$here/data_cache" logger=csv > "$out/logs/$(log_name "$1").log" 2>&1) \
     && echo "$1" >> "$queue.done"
 }
 mkdir -p "$out/logs"
