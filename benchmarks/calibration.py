@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-
 SPLIT = "test"
 
 

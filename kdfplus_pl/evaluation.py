@@ -13,8 +13,9 @@ sets, and nothing in it reaches a test set or a training cloud that left the mem
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -101,7 +102,7 @@ def boundary_selection(stores: Sequence[DomainStore], t: int, buffer) -> list[Se
     sets = []
     if buffer is not None and len(buffer):
         domain, local = buffer.clouds()
-        for d in sorted(set(int(x) for x in domain)):
+        for d in sorted({int(x) for x in domain}):
             if d < t:
                 sets.append(SelectionSet(d, stores[d], memory_set(stores[d], local[domain == d])))
     if stores[t].has_validation:

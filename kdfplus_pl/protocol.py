@@ -20,33 +20,61 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import lightning as L
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from kdfplus_pl.callbacks import BatchExpansion, CheckpointOnSigterm, FaultPoints, MemoryUpdate
-from kdfplus_pl.checkpoints import AtomicCheckpointIO, DomainCheckpoint, load_checked, resume_checkpoint, save_checked
+from kdfplus_pl.callbacks import (
+    BatchExpansion,
+    CheckpointOnSigterm,
+    FaultPoints,
+    MemoryUpdate,
+)
+from kdfplus_pl.checkpoints import (
+    AtomicCheckpointIO,
+    DomainCheckpoint,
+    load_checked,
+    resume_checkpoint,
+    save_checked,
+)
 from kdfplus_pl.config import domain_configs, is_joint, protocol_steps, validate_config
 from kdfplus_pl.data.datamodule import DomainDataModule
+from kdfplus_pl.data.memory_data import MemoryDataset
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.data.store import DomainStore
-from kdfplus_pl.data.memory_data import MemoryDataset
 from kdfplus_pl.errors import ConfigError
-from kdfplus_pl.evaluation import boundary_selection, domain_recall, evaluate_domain, evaluate_splits  # noqa: F401
+from kdfplus_pl.evaluation import (  # noqa: F401
+    boundary_selection,
+    domain_recall,
+    evaluate_domain,
+    evaluate_splits,
+)
+from kdfplus_pl.loggers import finish_loggers, log_config, log_recall_matrix
 from kdfplus_pl.memory.buffer import MemoryBuffer
 from kdfplus_pl.memory.policies import equal_shares
 from kdfplus_pl.methods.compose import build_method
-from kdfplus_pl.loggers import finish_loggers, log_config, log_recall_matrix
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.provenance import code_commit, generator_version, machine_info
-from kdfplus_pl.report import format_recall_table, plot_curves, plot_recall_heatmap, recall_summary, write_results_json
+from kdfplus_pl.report import (
+    format_recall_table,
+    plot_curves,
+    plot_recall_heatmap,
+    recall_summary,
+    write_results_json,
+)
 from kdfplus_pl.requeue import RequeueOnWarning, requeue_active, requeue_on_warning
-from kdfplus_pl.run_guard import RunLock, check_config_unchanged, check_writable, checkpoint_bytes
+from kdfplus_pl.run_guard import (
+    RunLock,
+    check_config_unchanged,
+    check_writable,
+    checkpoint_bytes,
+)
 from kdfplus_pl.utils import atomic_write_text, process_rank
 
 log = logging.getLogger("kdfplus_pl")
@@ -268,7 +296,7 @@ class Scores:
     per_group: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
 
     @classmethod
-    def empty(cls, T: int) -> "Scores":
+    def empty(cls, T: int) -> Scores:
         return cls(R=[[None] * T for _ in range(T)], R1pct=[[None] * T for _ in range(T)])
 
     def record(self, t: int, e: int, name: str, res: dict[str, Any]) -> None:

@@ -20,7 +20,8 @@ def code_commit() -> str | None:
     files), or None outside a git checkout (an installed wheel)."""
     def git(*args: str) -> str | None:
         try:
-            out = subprocess.run(["git", "-C", str(PACKAGE_ROOT), *args], capture_output=True, text=True, timeout=10)
+            out = subprocess.run(["git", "-C", str(PACKAGE_ROOT), *args], capture_output=True, text=True, timeout=10,
+                                 check=False)
         except (OSError, subprocess.SubprocessError):
             return None
         return out.stdout.strip() if out.returncode == 0 else None

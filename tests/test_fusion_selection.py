@@ -11,8 +11,8 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
-
 from conftest import TINY
+
 from kdfplus_pl.data.datamodule import DomainDataModule
 from kdfplus_pl.data.memory_data import MemoryDataset
 from kdfplus_pl.errors import ConfigError
@@ -61,7 +61,7 @@ def test_distillation_from_an_identical_teacher_is_zero_when_it_normalises_as_th
         dm = DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0,
                               memory=MemoryDataset(tiny_stores, _memory(tiny_stores)), replay=replay)
         batches = (b[0] if isinstance(b, tuple) else b for b in dm.train_dataloader())  # ER: (batch, idx, loader)
-        batch = next(b for b in batches if (b["mem"] if "mem" in b else b)["is_memory"].sum() >= 4)
+        batch = next(b for b in batches if b.get("mem", b)["is_memory"].sum() >= 4)
         module.train()
         before = {k: v.clone() for k, v in module.teacher.state_dict().items()}
         results[norm] = _kd_and_grad(module, batch)
@@ -135,7 +135,7 @@ def test_selection_data_are_the_memory_and_the_current_validation_split_only(tin
 
 
 def test_the_selection_score_weights_each_domain_equally_and_skips_unscorable_ones(tiny_stores, monkeypatch):
-    import kdfplus_pl.evaluation as evaluation
+    from kdfplus_pl import evaluation
 
     by_domain = {0: 50.0, 1: 70.0, 2: float("nan")}  # domain 2: no query with a true match
     sets = [SelectionSet(d, tiny_stores[d], tiny_stores[d].split("val")) for d in by_domain]
@@ -174,7 +174,8 @@ def _train(data_root, run_dir, fault=None):
     env.update(WANDB_MODE="disabled", OMP_NUM_THREADS="1", **({"KDFPLUS_FAULT": fault} if fault else {}))
     exe = str(Path(sys.executable).with_name("kdfplus-train"))
     return subprocess.run([exe, *AUTO, f"data.root={data_root}", f"output.run_dir={run_dir}",
-                           f"hydra.run.dir={run_dir}/hydra"], env=env, capture_output=True, text=True, timeout=600)
+                           f"hydra.run.dir={run_dir}/hydra"], env=env, capture_output=True, text=True, timeout=600,
+                          check=False)
 
 
 def test_a_kill_during_the_alpha_search_resumes_to_the_same_alpha_and_numbers(tiny_stores, data_root, tmp_path):

@@ -10,17 +10,22 @@ import json
 import numpy as np
 import pytest
 import torch
+from miniatures import write_kitti, write_mulran, write_pnv_benchmark
 from omegaconf import OmegaConf
 from scipy.spatial.distance import cdist
+from test_real_sources import (
+    POINTS,
+    _brute_multi,
+    _domain,
+    _write_legacy,
+    legacy_domain,
+)
 
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.data.store import FORMAT_VERSION, DomainStore, Thresholds
 from kdfplus_pl.data.validation import ValidationSpec, carve_validation, matched_clouds
 from kdfplus_pl.errors import ConfigError, DataError
 from kdfplus_pl.protocol import domain_recall
-
-from miniatures import write_kitti, write_mulran, write_pnv_benchmark
-from test_real_sources import POINTS, _brute_multi, _domain, _write_legacy, legacy_domain
 
 THR = Thresholds(train_positive=10, train_negative=50, test=25)
 MULTI = {"kind": "multi_session", "groups": ["all"]}

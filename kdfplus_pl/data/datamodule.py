@@ -11,7 +11,8 @@ domains are always negatives) without any per-pair Python work.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -75,7 +76,7 @@ class PairDataset(Dataset):
 class EvalDataset(Dataset):
     """The clouds of one domain's test set (databases of every run) or validation split, in their order."""
 
-    def __init__(self, store: DomainStore, split: "str | EvalSet" = "test"):
+    def __init__(self, store: DomainStore, split: str | EvalSet = "test"):
         self.store = store
         self.idx = store.split(split).idx
 
@@ -146,7 +147,11 @@ class DomainDataModule(L.LightningDataModule):
         ``store``'s in one index space, with domain ids ``domain_id + 1, ...``.
         """
         super().__init__()
-        from kdfplus_pl.data.memory_data import MixedPairDataset, concat_csr, memory_positives
+        from kdfplus_pl.data.memory_data import (
+            MixedPairDataset,
+            concat_csr,
+            memory_positives,
+        )
 
         self.store = store
         self.domain_id = int(domain_id)
@@ -190,7 +195,11 @@ class DomainDataModule(L.LightningDataModule):
             return current
         from lightning.pytorch.utilities import CombinedLoader
 
-        from kdfplus_pl.data.memory_data import MemoryBatchSampler, MemoryLoader, MemorySampleBatchSampler
+        from kdfplus_pl.data.memory_data import (
+            MemoryBatchSampler,
+            MemoryLoader,
+            MemorySampleBatchSampler,
+        )
 
         seed = self.seed * 1000 + self.domain_id
         if self.replay == "sample_er":  # CCL: individual memory clouds
@@ -211,7 +220,7 @@ class DomainDataModule(L.LightningDataModule):
         return DataLoader(PairDataset(self.store, self.domain_id), batch_size=self.eval_batch_size, shuffle=False,
                           collate_fn=_identity, num_workers=self.num_workers)
 
-    def eval_dataloader(self, split: "str | EvalSet" = "test") -> DataLoader:
+    def eval_dataloader(self, split: str | EvalSet = "test") -> DataLoader:
         """The test set's clouds (``split="test"``) or the validation split's (``"val"``), in order.
 
         A choice made at this domain's boundary (the continual setting) may read its ``"val"`` loader

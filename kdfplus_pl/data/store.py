@@ -155,7 +155,7 @@ class DomainStore:
         """The validation split's held-out clouds (its queries): never trained on."""
         return self.val_idx[self.val_query]
 
-    def split(self, name: "str | EvalSet") -> EvalSet:
+    def split(self, name: str | EvalSet) -> EvalSet:
         """The test set (``"test"``, the published protocol) or the validation split (``"val"``); an
         :class:`EvalSet` of this store (the memory's clouds at a boundary) is returned as it is."""
         if isinstance(name, EvalSet):
@@ -195,7 +195,7 @@ class DomainStore:
         eval_group: np.ndarray | None = None,
         evaluation: dict[str, Any] | None = None,
         validation: ValidationSpec | None = None,
-    ) -> "DomainStore":
+    ) -> DomainStore:
         """Build tuples, validate, and write the store atomically. Returns the opened store.
 
         ``eval_group`` (one int per cloud; default 0) names each evaluation cloud's set,
@@ -265,13 +265,13 @@ class DomainStore:
             "counts": {
                 "clouds": int(n),
                 "points_per_cloud": int(clouds.shape[1]),
-                "runs": int(len(np.unique(runs))),
-                "train": int(len(train_idx)),
+                "runs": len(np.unique(runs)),
+                "train": len(train_idx),
                 "train_with_positives": int((positives.counts() > 0).sum()),
-                "eval": int(len(eval_idx)),
+                "eval": len(eval_idx),
                 "eval_queries": int(arrays["eval_query"].sum()),
                 "val": int(split.val_mask.sum()),
-                "val_database": int(len(val_idx)),
+                "val_database": len(val_idx),
                 "val_ring": int(split.info["ring"]),
                 "training_region": int(split.info["training_region"]),
             },
@@ -307,7 +307,7 @@ class DomainStore:
             ) from exc
 
     @classmethod
-    def open(cls, root: str | Path, verify: bool = True) -> "DomainStore":
+    def open(cls, root: str | Path, verify: bool = True) -> DomainStore:
         """Open a store, checking that its files match the manifest (shapes and sha256)."""
         root = Path(root)
         if not root.is_dir():
@@ -442,7 +442,7 @@ class DomainStore:
         return int((matched & es.query[members]).sum())
 
     # ------------------------------------------------------------ eval truth
-    def eval_arrays(self, split: "str | EvalSet" = "test") -> dict[str, np.ndarray]:
+    def eval_arrays(self, split: str | EvalSet = "test") -> dict[str, np.ndarray]:
         """Positions, runs, timestamps, query flags and groups of a split's clouds, in its order."""
         es = self.split(split)
         return {

@@ -53,7 +53,7 @@ class ValidationSpec:
             raise ConfigError(f"{where}: validation.seed={self.seed!r} must be an integer.")
 
     @classmethod
-    def from_config(cls, data_validation: Any, domain_validation: Any, where: str) -> "ValidationSpec":
+    def from_config(cls, data_validation: Any, domain_validation: Any, where: str) -> ValidationSpec:
         """The data-wide settings with a domain's own on top (as preprocessing merges)."""
         merged = {**dict(data_validation or {}), **dict(domain_validation or {})}
         try:
@@ -119,7 +119,7 @@ def carve_validation(positions: np.ndarray, runs: np.ndarray, timestamps: np.nda
     target = int(round(float(spec.fraction) * len(train)))
     none = ValidationSplit(np.asarray(train_mask, bool).copy(), np.zeros(n, bool), np.zeros(n, bool),
                            np.zeros(n, np.int32), val_eval,
-                           {"centres": [], "radii_m": [], "ring": 0, "training_region": int(len(train))})
+                           {"centres": [], "radii_m": [], "ring": 0, "training_region": len(train)})
     if target == 0:
         return none
     pos = np.asarray(positions, np.float64)[train]
@@ -167,7 +167,7 @@ def carve_validation(positions: np.ndarray, runs: np.ndarray, timestamps: np.nda
         val_mask[train[queries]] = True
         val_group[train[members]] = g
     val_eval["groups"] = [name for name, _, _ in groups]
-    info = {"centres": centres, "radii_m": radii, "ring": int(ring.sum()), "training_region": int(len(train)),
+    info = {"centres": centres, "radii_m": radii, "ring": int(ring.sum()), "training_region": len(train),
             "unscored": int(val.sum() - scored)}
     return ValidationSplit(out_train, val_mask, val_member, val_group, val_eval, info)
 

@@ -15,7 +15,9 @@ model). The chosen α and every α's score are kept per step (results.json ``fus
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+import math
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 
@@ -41,9 +43,8 @@ class KnowledgeFusion(MethodPart):
 
     def __init__(self, alpha: float | str = 0.5, grid: Sequence[float] = DEFAULT_GRID):
         self.auto = alpha == "auto"
-        if not self.auto:
-            if isinstance(alpha, str) or not 0 <= alpha <= 1:
-                raise ConfigError(f"method.fusion.alpha={alpha!r} must be within [0, 1], or 'auto' (chosen at each "
+        if not self.auto and (isinstance(alpha, str) or not 0 <= alpha <= 1):
+            raise ConfigError(f"method.fusion.alpha={alpha!r} must be within [0, 1], or 'auto' (chosen at each "
                                   "boundary on the memory and the current validation split).")
         grid = [float(a) for a in grid]
         if not grid or any(not 0 <= a <= 1 for a in grid) or len(set(grid)) != len(grid):
@@ -74,7 +75,7 @@ class KnowledgeFusion(MethodPart):
                 fault_point("alpha_search")
         finally:
             module.backbone.load_state_dict(student)
-        finite = [(s, -a) for s, a in zip(scores, self.grid) if s == s]
+        finite = [(s, -a) for s, a in zip(scores, self.grid) if not math.isnan(s)]
         best = -max(finite)[1] if finite else 0.0  # nothing scorable: keep the student (no fusion)
         self.chosen[domain_id] = best
         self.scores[domain_id] = {"alpha": list(self.grid), "score": scores, "per_domain": per_domain}
