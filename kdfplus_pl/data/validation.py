@@ -11,9 +11,10 @@ The rule (docs/datasets.md, "The validation split"):
   multi-session domains (Oxford, In-house), an older revisit of the same sequence for single-session
   ones (MulRan, KITTI). Each region takes the training clouds nearest its centre, so the regions hold
   ``fraction`` of the training clouds (and about that share of the training places).
-* **Ring.** A training cloud within ``thresholds.train_negative`` of any validation cloud is neither
-  training nor validation, as the ring around the test regions is: no validation cloud is a
-  training positive or a non-negative of a training cloud.
+* **Ring.** A training cloud within ``thresholds.train_negative`` of any validation cloud (or within
+  ``thresholds.test``, if a config sets that larger) is neither training nor validation, as the ring
+  around the test regions is: no validation cloud is a training positive or a non-negative of a
+  training cloud, nor has a training cloud as a true match.
 * **Protocol.** Validation is scored as test is, the held-out clouds querying a database of every
   cloud of the training region (as a test query searches a whole run): multi-session (every ordered
   pair of runs, true matches within ``thresholds.test``) or single-session (revisits within one
@@ -152,8 +153,10 @@ def carve_validation(positions: np.ndarray, runs: np.ndarray, timestamps: np.nda
         val[take] = True
         centres.append(pos[c].tolist())
         radii.append(float(np.linalg.norm(pos[take] - pos[c], axis=1).max()))
-    # The ring: training clouds within the non-negative distance of a validation cloud.
-    dist, _ = cKDTree(pos[val]).query(pos, distance_upper_bound=thresholds.train_negative * (1 + 1e-12))
+    # The ring: training clouds within the non-negative distance of a validation cloud (or within the test
+    # threshold, where a config sets it larger: no training cloud may be a held-out query's true match).
+    ring_m = max(thresholds.train_negative, thresholds.test)
+    dist, _ = cKDTree(pos[val]).query(pos, distance_upper_bound=ring_m * (1 + 1e-12))
     ring = ~val & np.isfinite(dist)
     scored, groups = _scored_sets(pos, run, time, val, kind, thresholds.test, exclusion)
     if not groups:
