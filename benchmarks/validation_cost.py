@@ -37,6 +37,9 @@ def main() -> None:
     ap.add_argument("--method", default="finetune")
     ap.add_argument("overrides", nargs="*", help="more Hydra overrides for the runs")
     args = ap.parse_args()
+    # "--backbones a b key=value" leaves the overrides in the backbone list: move them where they belong.
+    args.overrides += [b for b in args.backbones if "=" in b]
+    args.backbones = [b for b in args.backbones if "=" not in b]
     for b in args.backbones:
         with tempfile.TemporaryDirectory() as tmp:
             test = run_one(b, args.method, "test", Path(tmp) / "test", args.overrides)
