@@ -59,7 +59,7 @@ SPEC_KEYS = ("study_name", "objectives", "directions", "n_trials", "sampler", "p
 # real run's results.json.
 TEST_OBJECTIVES = ("mean_recall_at_1", "forgetting", "forgetting_common")  # figures of the test sets
 VAL_OBJECTIVES = tuple(f"val.{k}" for k in TEST_OBJECTIVES)  # the same figures on the validation split
-OBJECTIVE_KEYS = (*VAL_OBJECTIVES, *TEST_OBJECTIVES, "wall_time_s", "train_steps", "completed_steps",
+OBJECTIVE_KEYS = (*VAL_OBJECTIVES, *TEST_OBJECTIVES, "wall_time_s", "eval_time_s", "train_steps", "completed_steps",
                   "nonfinite_steps_skipped", "peak_rss_mb", "peak_rss_children_mb")
 # The one way to rank trials on test figures; the study records that it was given.
 TUNE_ON_TEST_FLAG = "--tune-on-test-sets"

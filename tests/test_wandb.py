@@ -68,7 +68,7 @@ def test_a_failed_run_finishes_its_wandb_run_as_failed(compose_cfg, tiny_stores,
     def broken(*a, **k):
         raise RuntimeError("evaluation failed")
 
-    monkeypatch.setattr(protocol, "evaluate_domain", broken)
+    monkeypatch.setattr(protocol, "evaluate_splits", broken)
     cfg = compose_cfg(f"output.root={tmp_path}", "logger=wandb", "protocol.stop_after=1", "eval.untrained=false",
                       "+sweep.study=my_study")
     with pytest.raises(RuntimeError, match="evaluation failed"):
