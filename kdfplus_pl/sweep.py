@@ -498,20 +498,21 @@ def _check_reads_validation(spec, cfg) -> None:
                           "without one (validation.fraction=0). Fix: data.validation.fraction=0.1 (the default).")
 
 
-def _allow_test_objective(spec, study, tune_on_test: bool) -> None:
-    """Refuse a study that ranks trials on test figures, unless the flag says so; the study records it."""
+def _refuse_test_objective(spec) -> None:
+    """A study that ranks trials on test figures is refused unless --tune-on-test-sets is given."""
     bad = tunes_on_test(spec)
-    if not bad:
-        return
-    if not tune_on_test:
-        raise ConfigError(
-            f"{spec['path']}: objectives {bad} are test-set figures: ranking (and pruning) trials on them tunes the "
-            "settings on the test sets, and the best trial's test figures then overstate what the settings do on "
-            f"new data. Fix: use {[f'val.{o}' for o in bad]} (the validation split, held-out places of each "
-            f"training region). To rank on test figures anyway, pass {TUNE_ON_TEST_FLAG}; the study records it.")
-    print(f"[kdfplus-sweep] WARNING: {TUNE_ON_TEST_FLAG}: this study ranks trials on the TEST sets ({bad}); its best "
-          "trials' test figures are not an unbiased estimate. Recorded in the study as user attribute "
-          "'tuned_on_test_sets'.", file=sys.stderr, flush=True)
+    raise ConfigError(
+        f"{spec['path']}: objectives {bad} are test-set figures: ranking (and pruning) trials on them tunes the "
+        "settings on the test sets, and the best trial's test figures then overstate what the settings do on "
+        f"new data. Fix: use {[f'val.{o}' for o in bad]} (the validation split, held-out places of each "
+        f"training region). To rank on test figures anyway, pass {TUNE_ON_TEST_FLAG}; the study records it.")
+
+
+def _record_test_tuning(spec, study) -> None:
+    """Say loudly that the study ranks on test figures, and record it in the study."""
+    print(f"[kdfplus-sweep] WARNING: {TUNE_ON_TEST_FLAG}: this study ranks trials on the TEST sets "
+          f"({tunes_on_test(spec)}); its best trials' test figures are not an unbiased estimate. Recorded in the "
+          "study as user attribute 'tuned_on_test_sets'.", file=sys.stderr, flush=True)
     study.set_user_attr("tuned_on_test_sets", True)
 
 
@@ -568,10 +569,11 @@ def worker(spec, storage, root: Path, overrides: list[str], n_trials: int, max_t
     if max_failures < 1:
         raise ConfigError(f"--max-failures {max_failures} must be >= 1.")
     if tunes_on_test(spec) and not tune_on_test:
-        _allow_test_objective(spec, None, False)  # refuses before anything is created
+        _refuse_test_objective(spec)  # before anything is created
     preflight(spec, overrides, root)
     study = open_study(spec, storage)
-    _allow_test_objective(spec, study, tune_on_test)
+    if tunes_on_test(spec):
+        _record_test_tuning(spec, study)
     wdir = root / "workers" / worker_id()
     record = wdir / "current_trial.json"
     ran, failures = 0, 0
