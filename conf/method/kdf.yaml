@@ -11,6 +11,10 @@ distill:
 sampling: random
 sampling_floor: 0.01
 replay: mix
+# KDF replays as InCloud does (Table I: Mix), whose trainer applies the triplet loss to the whole mixed
+# batch; with the triplet loss on the current clouds only, the memory clouds got nothing but the ranking
+# term and KDF without fusion forgot more than fine-tuning (docs/methods.md, "Why KDF forgot").
+pr_on: all
 memory:
   policy: max_replacement
   num_pairs: 256        # pairs: the paper's memory of 512 clouds
