@@ -52,7 +52,7 @@ def test_distillation_from_an_identical_teacher_is_zero_when_it_normalises_as_th
     teacher_norm=batch normalises the teacher's sub-batches as the student's are: zero loss, zero gradient."""
     results = {}
     for norm in ("running", "batch"):
-        cfg = compose_cfg("method=kdf", "method.memory.num_pairs=16", "method.fusion.enabled=false",
+        cfg = compose_cfg("method=kdf", "method.memory.num_pairs=16", "method.fusion.enabled=false", "method.pr_on=current",
                           f"method.replay={replay}", f"+method.teacher_norm={norm}", f"+method.memory_forward={forward}")
         L.seed_everything(0, verbose=False)
         module = build_module(cfg)
