@@ -10,9 +10,9 @@ the k largest — one vectorised draw instead of k renormalisations. L̂ is the
 prediction itself, clipped at 0 (the head's output is unbounded) and floored at
 ``floor`` × its mean: most triplet targets are exactly 0, and a cloud whose
 prediction is 0 would otherwise never be drawn, so the floor keeps every cloud
-reachable without flattening the paper's proportionality above it. (Until
-session 9 predictions went through softplus first; on triplet losses of 0–0.5
-that is 0.69–0.97, a near-uniform draw: docs/methods.md.)
+reachable without flattening the paper's proportionality above it. (A softplus of
+the predictions, tried before, maps triplet losses of 0–0.5 to 0.69–0.97, a
+near-uniform draw: docs/methods.md.)
 
 The stored partner of a chosen anchor is a random true positive (seeded),
 preferring clouds not already chosen, as InCloud never reuses a cloud.
