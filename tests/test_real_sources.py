@@ -77,11 +77,17 @@ def _random_embeddings(store, seed=0):
 
 
 # ------------------------------------------------------------------ PointNetVLAD format
-def test_oxford_layout_prepares_and_scores_like_brute_force(compose_cfg, tmp_path):
-    info = write_pnv_benchmark(tmp_path / "benchmark_datasets" / "oxford", runs=3, places=12, points=POINTS)
+def oxford_miniature(compose_cfg, tmp_path, places: int) -> tuple[dict, dict]:
+    """Three Oxford-layout runs of ``places`` submaps, and conf/domain/oxford.yaml pointed at them."""
+    info = write_pnv_benchmark(tmp_path / "benchmark_datasets" / "oxford", runs=3, places=places, points=POINTS)
     d = _domain(compose_cfg, "oxford", root=str(tmp_path), test_regions=info["test_regions"],
                 region_half_width=info["region_half_width"], points_per_submap=POINTS,
                 groups=[{"name": "oxford", "runs": [0, 1, 2], "queries": "regions"}])
+    return info, d
+
+
+def test_oxford_layout_prepares_and_scores_like_brute_force(compose_cfg, tmp_path):
+    info, d = oxford_miniature(compose_cfg, tmp_path, places=12)
     store = _prepare(d, tmp_path / "stores")
     c = store.manifest["counts"]
     centre = np.asarray(info["test_regions"][0])

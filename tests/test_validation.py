@@ -19,6 +19,7 @@ from test_real_sources import (
     _domain,
     _write_legacy,
     legacy_domain,
+    oxford_miniature,
 )
 
 from kdfplus_pl.data.prepare import prepare_domain
@@ -150,10 +151,7 @@ def _single(emb, ev, m, store):
 
 
 def test_oxford_layout_validation(compose_cfg, tmp_path):
-    info = write_pnv_benchmark(tmp_path / "benchmark_datasets" / "oxford", runs=3, places=80, points=POINTS)
-    d = _domain(compose_cfg, "oxford", root=str(tmp_path), test_regions=info["test_regions"],
-                region_half_width=info["region_half_width"], points_per_submap=POINTS,
-                groups=[{"name": "oxford", "runs": [0, 1, 2], "queries": "regions"}])
+    info, d = oxford_miniature(compose_cfg, tmp_path, places=80)
     store = _prepare(d, tmp_path / "stores")
     _check_store(store, _multi)
     centre = np.asarray(info["test_regions"][0])
