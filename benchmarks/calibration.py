@@ -2,7 +2,7 @@
 
     python benchmarks/calibration.py RUN_DIR [RUN_DIR ...] [--joint JOINT_RUN_DIR ...]
 
-RUN_DIRs are sequential fine-tuning runs (one per seed) of ``experiment=demo`` or ``results``;
+RUN_DIRs (a run's directory, or the summary ``kdfplus-report --collect`` wrote of it) are sequential fine-tuning runs (one per seed) of ``experiment=demo`` or ``results``;
 JOINT_RUN_DIRs the joint-training runs (``protocol.mode=joint``). ``--split val`` reads the
 validation split's figures (what the benchmark is calibrated on), ``test`` (default) the test sets'. Prints, per
 domain, mean ± std over the runs of: the untrained network's Recall@1, R@1
@@ -26,7 +26,8 @@ SPLIT = "test"
 
 def _load(run: Path) -> dict:
     """A run's results; with ``--split val`` its validation figures where the test ones are."""
-    r = json.loads((run / "results.json").read_text())
+    path = run if run.suffix == ".json" else run / "results.json"  # a run directory or a collected summary
+    r = json.loads(path.read_text())
     if SPLIT == "val":
         r = {**r, **{k: r["val"][k] for k in ("recall_at_1", "mean_recall_at_1", "forgetting", "untrained_recall_at_1")}}
     return r
