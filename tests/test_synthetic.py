@@ -126,6 +126,33 @@ def test_traversals_differ_in_lateral_offset(built):
     assert np.ptp([np.median(x) for x in lateral]) > 0.05
 
 
+def test_reverse_pieces_spread_the_reverse_share_round_the_loop():
+    """reverse_pieces=k: the reversed share of the loop lies in k separate stretches, about L/k apart,
+    together as long as one stretch of reverse_fraction; k=1 is the single stretch (every pose equal)."""
+    kw = {"traversals": 4, "scans_per_traversal": 400, "route_length": 1000.0, "reverse_every": 4,
+          "reverse_fraction": 0.2}
+    one = SyntheticSource("campus", "ouster64", seed=3, **kw)
+    four = SyntheticSource("campus", "ouster64", seed=3, reverse_pieces=4, **kw)
+    world = one.world()
+    a, b = one.trajectory(world, 3), four.trajectory(world, 3)
+    assert np.array_equal(a["s"], b["s"])  # the same drive, only the reversed stretches differ
+    L = world.route.length
+
+    def stretches(tr):
+        order = np.argsort(np.mod(tr["s"], L))
+        rev = tr["reversed"][order]
+        return int((rev & ~np.roll(rev, 1)).sum())  # starts of reversed runs round the closed loop
+
+    assert stretches(a) == 1 and stretches(b) == 4
+    assert abs(a["reversed"].mean() - 0.2) < 0.03 and abs(b["reversed"].mean() - 0.2) < 0.03
+    starts = np.sort(np.mod(b["s"][b["reversed"] & ~np.roll(b["reversed"], 1)], L))
+    assert np.allclose(np.diff(starts), L / 4, atol=10.0)
+    same = SyntheticSource("campus", "ouster64", seed=3, reverse_pieces=1, **kw).trajectory(world, 3)
+    assert all(np.array_equal(a[k], same[k]) for k in a)
+    with pytest.raises(ConfigError, match="reverse_pieces"):
+        SyntheticSource("campus", "ouster64", reverse_pieces=0)
+
+
 def test_reverse_pass_faces_the_other_way(built):
     src, a = built
     world = src.world()

@@ -53,13 +53,14 @@ GENERATOR_VERSION = 2
 #   heading_noise   sigma (deg) of the vehicle's yaw about the road direction, per scan
 #   reverse_every   every k-th traversal drives a stretch of the loop the other way
 #   reverse_fraction share of the loop that stretch covers
+#   reverse_pieces  that share split into this many stretches spread evenly round the loop (U-turns, detours)
 #   ray_scale       rays per scan relative to the sensor's pattern (1 = >= 16k rays)
 #   mount_yaw       degrees the sensor is turned about the vertical on its vehicle (0: x forward)
 #   repeat_share    share of the loop rebuilt as copies of one stretch (look-alike places; World.repeat_stretches)
 #   repeat_length   metres of that stretch
 #   repeat_jitter   metres each copied object moves (heights and presence vary with it): alike, not equal
 _KNOBS = {"scene_change": 0.5, "lateral_offset": 0.5, "heading_noise": 2.0, "reverse_every": 4,
-          "reverse_fraction": 0.2, "ray_scale": 1.0, "mount_yaw": 0.0, "repeat_share": 0.0, "repeat_length": 60.0,
+          "reverse_fraction": 0.2, "reverse_pieces": 1, "ray_scale": 1.0, "mount_yaw": 0.0, "repeat_share": 0.0, "repeat_length": 60.0,
           "repeat_jitter": 1.5}
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {"traversals": 3, "scans_per_traversal": 48, "route_length": 400.0, "test_regions": 2,
@@ -95,6 +96,9 @@ class SyntheticSource:
             raise ConfigError("synthetic source: scans_per_traversal must be >= 8.")
         if not 0.0 <= float(self.sizes["reverse_fraction"]) <= 1.0:
             raise ConfigError("synthetic source: reverse_fraction must be within [0, 1].")
+        if not (isinstance(self.sizes["reverse_pieces"], int) and self.sizes["reverse_pieces"] >= 1):
+            raise ConfigError(f"synthetic source: reverse_pieces={self.sizes['reverse_pieces']!r} must be an integer "
+                              ">= 1 (how many stretches share reverse_fraction of the loop).")
         self.names = {"world": world, "sensor": sensor, "preset": preset}
         self.seed = int(seed)
         self.workers = workers  # not part of the fingerprint: the output does not depend on it
@@ -130,7 +134,9 @@ class SyntheticSource:
         k = int(sz["reverse_every"])
         if k > 0 and t % k == k - 1 and sz["reverse_fraction"] > 0:
             start = rng.uniform(0, L)
-            reversed_ = np.mod(s - start, L) <= sz["reverse_fraction"] * L
+            pieces = int(sz["reverse_pieces"])
+            starts = start + np.arange(pieces) * L / pieces
+            reversed_ = (np.mod(s[:, None] - starts[None], L) <= sz["reverse_fraction"] * L / pieces).any(axis=1)
         lane = np.where(reversed_, -1.0, 1.0) * -_LANE  # keep right: the other lane when driving the other way
         lateral = (lane + rng.normal(0, sz["lateral_offset"]) +
                    0.5 * sz["lateral_offset"] * np.sin(s / 37.0 + rng.uniform(0, 2 * math.pi)))
