@@ -1,0 +1,92 @@
+"""Golden recall matrices: every method preset on every small backbone, the tiny protocol, bit for bit.
+
+A refactor must leave every number exactly as it was. This test runs each method preset through the
+tiny protocol (seed 0, one torch thread) and compares the recall matrices (test and validation) with
+those recorded in ``tests/golden/tiny_recall.json``, exactly. CASSPR-small costs several times the other
+two on a CPU, so its runs stop after two domains (the second still trains with a teacher, the memory
+and every part of the method); PointNetVLAD-small and MinkLoc3D-small run all four.
+
+A change that is meant to move the numbers (a new default, a fixed bug) rewrites the file on purpose:
+
+    KDFPLUS_UPDATE_GOLDEN=1 .venv/bin/pytest tests/test_golden.py -n 2
+
+and the commit says why. The file records the CPU and the torch build it was written on: float
+rounding differs between CPU families, so on another one the comparison is skipped (with the reason),
+never loosened.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from pathlib import Path
+
+import pytest
+import torch
+
+from kdfplus_pl.cli import config_dir
+from kdfplus_pl.protocol import run
+from kdfplus_pl.provenance import machine_info
+
+GOLDEN = Path(__file__).parent / "golden" / "tiny_recall.json"
+UPDATE = os.environ.get("KDFPLUS_UPDATE_GOLDEN") == "1"
+METHODS = sorted(p.stem for p in (Path(config_dir()) / "method").glob("*.yaml"))
+BACKBONES = {"pointnetvlad_small": 4, "minkloc3d_small": 4, "casspr_small": 2}  # domains run
+
+
+def _platform() -> dict:
+    """What the recorded floats depend on besides the code."""
+    m = machine_info()
+    return {"cpu": m["cpu"], "machine": platform.machine(), "torch": torch.__version__}
+
+
+def _recorded() -> dict:
+    return json.loads(GOLDEN.read_text()) if GOLDEN.exists() else {"platform": _platform(), "runs": {}}
+
+
+@pytest.fixture
+def one_thread():
+    """The golden numbers are one thread's: torch sums in another order at another thread count."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("backbone", sorted(BACKBONES))
+@pytest.mark.parametrize("method", METHODS)
+def test_recall_matrices_are_the_recorded_ones(method, backbone, compose_cfg, tiny_stores, tmp_path, one_thread):
+    key = f"{method}/{backbone}"
+    recorded = _recorded()
+    if not UPDATE and recorded["platform"] != _platform():
+        pytest.skip(f"golden matrices were recorded on {recorded['platform']}, this is {_platform()}: "
+                    f"rewrite them here with KDFPLUS_UPDATE_GOLDEN=1 to compare")
+    overrides = [f"output.root={tmp_path}", f"backbone={backbone}", f"method={method}", "seed=0",
+                 "eval.untrained=false", f"protocol.stop_after={BACKBONES[backbone]}"]
+    if compose_cfg(*overrides).method.get("memory"):  # the tiny domains hold too few clouds for 256 pairs
+        overrides.append("method.memory.num_pairs=16")
+    summary = run(compose_cfg(*overrides))
+    res = json.loads((Path(summary["run_dir"]) / "results.json").read_text())
+    got = {"recall_at_1": res["recall_at_1"], "val_recall_at_1": res["val"]["recall_at_1"]}
+    assert summary["completed_steps"] == BACKBONES[backbone]
+    if UPDATE:
+        _write(key, got)
+        return
+    assert key in recorded["runs"], f"no golden matrices for {key}: record them with KDFPLUS_UPDATE_GOLDEN=1"
+    assert got == recorded["runs"][key], f"{key}: the recall matrices changed"
+
+
+def _write(key: str, got: dict) -> None:
+    """Add one run's matrices to the file (xdist workers write one at a time, under a lock file)."""
+    import fcntl
+    import tempfile
+
+    GOLDEN.parent.mkdir(exist_ok=True)
+    with open(Path(tempfile.gettempdir()) / "kdfplus_golden.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        data = _recorded()
+        data["platform"] = _platform()
+        data["runs"][key] = got
+        data["runs"] = dict(sorted(data["runs"].items()))
+        GOLDEN.write_text(json.dumps(data, indent=1) + "\n")
