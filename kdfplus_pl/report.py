@@ -12,7 +12,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from .metrics import (
     mean_recall_at_1,
     mean_recall_curve,
 )
+from .utils import atomic_write_text
 
 __all__ = ["write_results_json", "recall_summary", "format_recall_table", "plot_recall_heatmap", "plot_curves"]
 
@@ -85,34 +85,6 @@ def _check_domains(domains: Sequence[str], M: np.ndarray, name: str = "recall_at
     if len(domains) != M.shape[0]:
         raise ValueError(f"{len(domains)} domain names for a {M.shape[0]} x {M.shape[0]} {name} matrix")
     return domains
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    """Write via a temp file in the same folder + fsync + os.replace, so a reader
-    (or a crash) never sees a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:  # persist the rename itself (POSIX); best effort elsewhere
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError:
-        pass
 
 
 # --------------------------------------------------------------------------- #
@@ -187,7 +159,7 @@ def write_results_json(
     if path.is_dir():
         path = path / "results.json"
     # allow_nan=False: fail loudly rather than emit the non-JSON token NaN
-    _atomic_write_text(path, json.dumps(result, indent=2, allow_nan=False) + "\n")
+    atomic_write_text(path, json.dumps(result, indent=2, allow_nan=False) + "\n")
     return result
 
 

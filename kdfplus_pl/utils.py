@@ -18,10 +18,34 @@ def process_rank() -> int:
     return 0
 
 
-def _atomic(path: Path, write, fault: bool = True) -> None:
-    """Write through ``write(f)`` into a temp file beside ``path``, fsync it, rename it into place.
+def _umask() -> int:
+    """The process's umask (reading it means setting it: put it straight back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
-    ``fault``: pass the ``checkpoint_write`` fault point between the fsync and the rename."""
+
+def _fsync_dir(folder: Path) -> None:
+    """Persist a rename in ``folder`` (POSIX); best effort where a folder cannot be opened."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _atomic(path: Path, write, fault: bool = True) -> None:
+    """The one atomic writer: ``write(f)`` into a temp file beside ``path``, fsync, rename, fsync the folder.
+
+    A reader (or a crash) sees the old file or the new one, never half of one. The file gets the mode
+    a plain ``open`` would give it (0666 less the umask; ``mkstemp`` alone makes 0600, which locks out a
+    group reading runs on a shared file system). ``fault``: pass the ``checkpoint_write`` fault point
+    between the fsync and the rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -30,6 +54,7 @@ def _atomic(path: Path, write, fault: bool = True) -> None:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
         if fault:
             fault_point("checkpoint_write")
         os.replace(tmp, path)
@@ -37,6 +62,12 @@ def _atomic(path: Path, write, fault: bool = True) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write(path: Path, write, fault: bool = False) -> None:
+    """Write a file atomically through ``write(f)`` (a binary file object): see :func:`_atomic`."""
+    _atomic(path, write, fault=fault)
 
 
 def atomic_write_text(path: Path, text: str) -> None:

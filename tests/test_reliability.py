@@ -180,3 +180,22 @@ def test_too_few_points_for_a_backbone(compose_cfg, tmp_path):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             validate_config(cfg)
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002])
+def test_every_file_a_run_writes_has_the_umasks_mode(compose_cfg, tiny_stores, tmp_path, umask):
+    """A group reading runs on a shared file system must be able to: no file a run writes (config,
+    progress, results, checkpoints and their checksums) keeps mkstemp's 0600."""
+    import os
+    import stat
+
+    before = os.umask(umask)
+    try:
+        summary = run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}"))
+    finally:
+        os.umask(before)
+    files = [p for p in Path(summary["run_dir"]).rglob("*") if p.is_file() and not p.name.startswith(".lock")]
+    names = {p.name for p in files}
+    assert {"config.yaml", "progress.json", "results.json"} <= names and any(n.endswith(".ckpt") for n in names)
+    modes = {str(p.relative_to(tmp_path)): oct(stat.S_IMODE(p.stat().st_mode)) for p in files}
+    assert set(modes.values()) == {oct(0o666 & ~umask)}, modes

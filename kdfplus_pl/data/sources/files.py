@@ -30,6 +30,7 @@ from kdfplus_pl.data.preprocess import PreprocessConfig, normalise_unit, preproc
 from kdfplus_pl.data.scans import READERS
 from kdfplus_pl.errors import DataError
 from kdfplus_pl.faults import fault_point
+from kdfplus_pl.utils import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -78,12 +79,7 @@ def _digest(files: list[ScanFile], reader: str, pre: PreprocessConfig | None, nu
 
 
 def save_chunk(path: Path, arr: np.ndarray) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, arr, allow_pickle=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)  # a chunk file exists whole or not at all
+    atomic_write(path, lambda f: np.save(f, arr, allow_pickle=False))  # a chunk exists whole or not at all
 
 
 def load_chunk(path: Path, shape: tuple[int, ...]) -> np.ndarray | None:
