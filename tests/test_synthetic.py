@@ -76,6 +76,26 @@ def test_fingerprint_follows_what_determines_the_output():
     assert src.describe()["generator_version"] == synthetic.GENERATOR_VERSION
 
 
+def test_every_generator_version_stays_selectable(monkeypatch):
+    """v2 is v2's table exactly; a later version changes only what GENERATOR_CHANGES lists; the version
+    is part of the description (so of every store's fingerprint); a domain's own setting still wins."""
+    monkeypatch.setitem(synthetic.GENERATOR_CHANGES, 3, {"reverse_pieces": 4, "scene_change": 1.0})
+    monkeypatch.setattr(synthetic, "GENERATOR_VERSION", 3)
+    v2 = SyntheticSource("campus", "ouster64", seed=5, generator=2)
+    assert v2.sizes == PRESETS["default"] and v2.describe()["generator_version"] == 2
+    latest = SyntheticSource("campus", "ouster64", seed=5)
+    assert latest.generator == synthetic.GENERATOR_VERSION == max(synthetic.GENERATOR_CHANGES)
+    changed = {k for k in latest.sizes if latest.sizes[k] != v2.sizes[k]}
+    expected = {k for v, ch in synthetic.GENERATOR_CHANGES.items() if v > 2 for k, x in ch.items() if x != v2.sizes[k]}
+    assert changed == expected and changed
+    assert latest.fingerprint() != v2.fingerprint()
+    key = sorted(expected)[0]
+    own = SyntheticSource("campus", "ouster64", seed=5, **{key: v2.sizes[key]})
+    assert own.sizes[key] == v2.sizes[key]
+    with pytest.raises(ConfigError, match=r"generator=7 is unknown.*data\.generator"):
+        SyntheticSource("campus", "ouster64", generator=7)
+
+
 # --------------------------------------------------------------------------- clouds and revisits
 def test_clouds_are_preprocessed(built):
     _, a = built

@@ -5,6 +5,7 @@ source:
   world: campus
   sensor: ouster64
   preset: ${data.preset}
+  generator: ${data.generator}
   seed: 202
   scene_change: 1.0     # campus parking lots turn over, and MulRan's DCC sequences are months apart
   heading_noise: 3.0

@@ -5,5 +5,6 @@ source:
   world: suburb
   sensor: velodyne32
   preset: ${data.preset}
+  generator: ${data.generator}
   seed: 404
 thresholds: {train_positive: 10, train_negative: 50, test: 25}   # paper, In-house

@@ -5,5 +5,6 @@ source:
   world: riverside
   sensor: ouster64
   preset: ${data.preset}
+  generator: ${data.generator}
   seed: 303
 thresholds: {train_positive: 10, train_negative: 20, test: 10}   # paper, MulRan

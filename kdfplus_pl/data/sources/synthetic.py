@@ -42,7 +42,9 @@ from kdfplus_pl.sim.worlds import LAYOUTS, World, make_world
 
 log = logging.getLogger(__name__)
 
-# Bump on any change to what the generator outputs: it is part of every store's fingerprint.
+# Bump on any change to what the generator outputs: it is part of every store's fingerprint. Every
+# earlier version stays selectable (``data.generator``, per domain ``source.generator``), so results
+# measured on it stay reproducible.
 GENERATOR_VERSION = 2
 
 # Sizes and difficulty knobs. tiny: tests (fewer rays, built once per test session; 48 scans over 400 m
@@ -68,6 +70,20 @@ PRESETS: dict[str, dict[str, Any]] = {
     "default": {"traversals": 4, "scans_per_traversal": 250, "route_length": 1000.0, "test_regions": 2, **_KNOBS},
     "large": {"traversals": 6, "scans_per_traversal": 500, "route_length": 2500.0, "test_regions": 4, **_KNOBS},
 }
+# What each version changes on top of the one before it, in every preset (a domain's own settings win);
+# version 2 is PRESETS as they stand. A new version adds its entry here and becomes GENERATOR_VERSION.
+GENERATOR_CHANGES: dict[int, dict[str, Any]] = {2: {}}
+
+
+def preset_sizes(preset: str, generator: int) -> dict[str, Any]:
+    """A preset's sizes and knobs as generator version ``generator`` sets them."""
+    sizes = dict(PRESETS[preset])
+    for version in sorted(GENERATOR_CHANGES):
+        if version <= generator:
+            sizes.update(GENERATOR_CHANGES[version])
+    return sizes
+
+
 _LANE = 1.75  # metres from the centreline to the middle of a lane (keep right)
 _BUFFER = 10.0  # metres around each test region that are neither training nor query
 
@@ -78,7 +94,7 @@ class SyntheticSource:
     kind = "synthetic"
 
     def __init__(self, world: str, sensor: str, preset: str = "default", seed: int = 0,
-                 workers: int | None = None, **overrides: Any):
+                 workers: int | None = None, generator: int | None = None, **overrides: Any):
         for key, table in (("world", LAYOUTS), ("sensor", SENSORS), ("preset", PRESETS)):
             value = {"world": world, "sensor": sensor, "preset": preset}[key]
             if value not in table:
@@ -88,8 +104,13 @@ class SyntheticSource:
             raise ConfigError(
                 f"synthetic source: unknown override(s) {sorted(unknown)}; allowed: {sorted(PRESETS['default'])}."
             )
+        generator = GENERATOR_VERSION if generator is None else generator  # None: the newest
+        if generator not in GENERATOR_CHANGES:
+            raise ConfigError(f"synthetic source: generator={generator!r} is unknown. Choose one of "
+                              f"{sorted(GENERATOR_CHANGES)} (data.generator, or source.generator per domain).")
+        self.generator = int(generator)
         self.sensor: SensorSpec = SENSORS[sensor]
-        self.sizes = {**PRESETS[preset], **overrides}
+        self.sizes = {**preset_sizes(preset, self.generator), **overrides}
         if self.sizes["traversals"] < 2:
             raise ConfigError("synthetic source: traversals must be >= 2 (evaluation retrieves across traversals).")
         if int(self.sizes["scans_per_traversal"]) < 8:
@@ -106,7 +127,7 @@ class SyntheticSource:
     def describe(self) -> dict[str, Any]:
         return {"kind": self.kind, **self.names, "seed": self.seed, "sizes": self.sizes,
                 "sensor_spec": asdict(self.sensor),
-                "generator_version": GENERATOR_VERSION}
+                "generator_version": self.generator}
 
     def fingerprint(self) -> str:
         return hashlib.sha256(json.dumps(self.describe(), sort_keys=True).encode()).hexdigest()
