@@ -25,7 +25,7 @@ from kdfplus_pl.data.tuples import neighbours_within
 from kdfplus_pl.metrics import _hit_counts, multi_session_recall, recall_at_k
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _timing import median_time  # noqa: E402
+from _timing import median_time
 
 
 def bare_torch(q: torch.Tensor, db: torch.Tensor, chunk: int = 4096) -> torch.Tensor:

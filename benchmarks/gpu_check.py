@@ -155,7 +155,7 @@ def dense_check(device: torch.device, batch: int, num_points: int, steps: int, c
         diff = float(((ref - got).norm(dim=1) / ref.norm(dim=1)).max())
         net.train()
 
-        def step():
+        def step(opt=opt, fwd=fwd, dtype=dtype):  # this iteration's optimiser, forward and precision
             opt.zero_grad(set_to_none=True)
             with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
                 emb = fwd(clouds, gem_rows=False)["embedding"]

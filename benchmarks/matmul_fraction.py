@@ -26,7 +26,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from kdfplus_pl.models.pointnetvlad import PointNetVLAD
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _timing import median_time  # noqa: E402
+from _timing import median_time
 
 
 def gemm_gflops(reps: int = 5) -> tuple[float, int]:

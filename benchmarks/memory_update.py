@@ -64,7 +64,7 @@ def main(argv=None) -> None:
         infer()
         t_inf.append(time.perf_counter() - t)
         t = time.perf_counter()
-        anchors, partners = select()
+        anchors, _partners = select()
         t_sel.append(time.perf_counter() - t)
     ti, ts = min(t_inf), min(t_sel)
     print(f"{cfg.backbone.name}, {args.n} clouds x {points} points, batch {args.batch}, {args.threads} thread(s)")

@@ -36,7 +36,7 @@ from kdfplus_pl.memory.sampling import select_pairs
 from kdfplus_pl.protocol import build_module
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _timing import fit_timed  # noqa: E402
+from _timing import fit_timed
 
 ALL = ["finetune", "lwf", "ewc", "incloud", "ccl", "micl", "kdf", "kdf_plus", "incloud_plus", "micl_plus"]
 

@@ -27,7 +27,7 @@ from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.protocol import build_module
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _timing import fit_timed  # noqa: E402
+from _timing import fit_timed
 
 
 def main(overrides: list[str]) -> None:

@@ -70,10 +70,10 @@ def _train(cfg: DictConfig):
 
 @_guarded
 def _prepare(cfg: DictConfig):
+    from omegaconf import OmegaConf
+
     from kdfplus_pl.config import domain_configs
     from kdfplus_pl.data.prepare import prepare_domain
-
-    from omegaconf import OmegaConf
 
     # `domain=<name>` prepares that one domain; otherwise every domain of the protocol.
     domains = [OmegaConf.to_container(cfg.domain, resolve=True)] if cfg.get("domain") else domain_configs(cfg)

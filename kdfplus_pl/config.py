@@ -10,7 +10,6 @@ from omegaconf import DictConfig, OmegaConf
 
 from kdfplus_pl.errors import ConfigError
 
-
 SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import os
 import secrets
+from pathlib import Path
 
 from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
@@ -106,7 +107,7 @@ def make_wandb_logger(save_dir: str, project: str = "kdfplus-pl", group: str | N
         offline = mode in ("offline", "dryrun") or not _wandb_key_available()
     id_file = os.path.join(save_dir, "wandb_id.txt")
     if os.path.exists(id_file):
-        run_id = open(id_file).read().strip()
+        run_id = Path(id_file).read_text().strip()
     else:
         run_id = secrets.token_hex(4)  # wandb ids: short lowercase alphanumerics
         os.makedirs(save_dir, exist_ok=True)

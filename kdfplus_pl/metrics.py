@@ -28,20 +28,20 @@ from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
 __all__ = [
-    "nearest_neighbours",
-    "nearest_neighbours_faiss",
-    "recall_at_k",
-    "recall_at_one_percent",
-    "one_percent_k",
-    "multi_session_recall",
-    "single_session_recall",
-    "mean_recall_at_1",
+    "EmbeddingCollector",
     "forgetting",
     "forgetting_common",
-    "mean_recall_curve",
-    "forgetting_curve",
     "forgetting_common_curve",
-    "EmbeddingCollector",
+    "forgetting_curve",
+    "mean_recall_at_1",
+    "mean_recall_curve",
+    "multi_session_recall",
+    "nearest_neighbours",
+    "nearest_neighbours_faiss",
+    "one_percent_k",
+    "recall_at_k",
+    "recall_at_one_percent",
+    "single_session_recall",
 ]
 
 

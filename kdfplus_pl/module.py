@@ -15,8 +15,10 @@ restarts ``global_step`` and the curves of domain 2 must follow domain 1's.
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import lightning as L
 import torch
@@ -24,8 +26,6 @@ from torch import nn
 
 from kdfplus_pl.data.augment import augment_batch
 from kdfplus_pl.data.datamodule import geometric_masks
-import copy
-
 from kdfplus_pl.errors import TrainingDiverged
 from kdfplus_pl.faults import fault_point
 from kdfplus_pl.losses import BatchHardTripletLoss
@@ -314,7 +314,7 @@ class ContinualLPRModule(L.LightningModule):
 
     def configure_optimizers(self):
         # A fresh optimizer and schedule per domain (a new Trainer per domain calls this again).
-        head = set(id(p) for p in self.loss_head.parameters()) if self.loss_head is not None else set()
+        head = {id(p) for p in self.loss_head.parameters()} if self.loss_head is not None else set()
         main = [p for p in self.parameters() if p.requires_grad and id(p) not in head]
         groups = [{"params": main, "lr": self.lr}]
         if head:

@@ -197,7 +197,7 @@ def build_module(cfg: DictConfig) -> ContinualLPRModule:
 def _make_loggers(cfg: DictConfig, run_dir: Path, resume: dict[str, Any]) -> list:
     """One logger object per configured backend, shared by every domain's training."""
     loggers = []
-    for name, spec in (cfg.get("logger") or {}).items():
+    for _name, spec in (cfg.get("logger") or {}).items():
         if spec is None:
             continue
         extra = resume if "ResumableCSVLogger" in str(spec.get("_target_", "")) else {}

@@ -28,7 +28,7 @@ from .metrics import (
 )
 from .utils import atomic_write_text
 
-__all__ = ["write_results_json", "recall_summary", "format_recall_table", "plot_recall_heatmap", "plot_curves"]
+__all__ = ["format_recall_table", "plot_curves", "plot_recall_heatmap", "recall_summary", "write_results_json"]
 
 RESULTS_NOTE = "list index i is step i+1 (row) / domain i+1 (column)"
 
@@ -281,7 +281,7 @@ def plot_first_domain_curves(curves: dict[str, tuple[list[float], list[float | N
     """The paper's Fig. 1: per method, R@1 on the first domain after each step (solid) and Forgetting (dashed)."""
     fig = _new_figure((7.0, 4.5))
     ax = fig.add_subplot(1, 1, 1)
-    for k, (method, (recall, forget)) in enumerate(sorted(curves.items())):
+    for _k, (method, (recall, forget)) in enumerate(sorted(curves.items())):
         steps = np.arange(1, len(recall) + 1)
         line = ax.plot(steps, recall, "-o", label=f"{method} R@1")[0]
         f = [np.nan if v is None else v for v in forget]

@@ -185,7 +185,7 @@ def figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
     paths = [plot_heatmap_grid(cells, out / "recall_matrices.png")]
     for backbone in sorted({b for _, b in groups}):
         curves = {}
-        for (m, b), (domains, R) in cells.items():
+        for (m, b), (_domains, R) in cells.items():
             if b == backbone:
                 first = [row[0] for row in R]
                 # Forgetting of the first domain after step l: its best score so far minus its current one.

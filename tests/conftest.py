@@ -7,9 +7,9 @@ import os
 import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
+from shared_data import SHARED, skipped_real_samples
 
 from kdfplus_pl.cli import config_dir
-from shared_data import SHARED, skipped_real_samples
 
 os.environ.setdefault("WANDB_MODE", "disabled")
 

@@ -32,10 +32,10 @@ def test_bad_settings_fail_before_training(compose_cfg, tiny_stores, tmp_path, o
 def _toy(tmp_path, **kw):
     n = 40
     pos = np.stack([np.arange(n) % 20 * 4.0, np.zeros(n)], 1)
-    args = dict(name="toy", clouds=np.zeros((n, 8, 3), np.float32), positions=pos, runs=np.repeat([0, 1], 20),
-                timestamps=np.arange(n, dtype=float), train_mask=np.ones(n, bool), eval_mask=np.ones(n, bool),
-                query_mask=np.ones(n, bool), thresholds=Thresholds(10, 20, 10), source={}, preprocess={},
-                fingerprint="f")
+    args = {"name": "toy", "clouds": np.zeros((n, 8, 3), np.float32), "positions": pos, "runs": np.repeat([0, 1], 20),
+                "timestamps": np.arange(n, dtype=float), "train_mask": np.ones(n, bool), "eval_mask": np.ones(n, bool),
+                "query_mask": np.ones(n, bool), "thresholds": Thresholds(10, 20, 10), "source": {}, "preprocess": {},
+                "fingerprint": "f"}
     args.update(kw)
     return DomainStore.write(tmp_path / "toy", **args)
 

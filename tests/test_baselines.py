@@ -139,7 +139,8 @@ def test_relaxation_decay_first_and_last_epoch():
     assert relaxation_factor(29, E) > 0.5 > relaxation_factor(30, E)  # halfway between the two middle epochs
     assert all(relaxation_factor(e, E) == pytest.approx(float(w[e]), rel=1e-9) for e in range(E))
     part = StructureAwareDistillation(weight=110.0)
-    fake = lambda e: SimpleNamespace(current_epoch=e, trainer=SimpleNamespace(max_epochs=E))
+    def fake(e):
+        return SimpleNamespace(current_epoch=e, trainer=SimpleNamespace(max_epochs=E))
     assert part.current_weight(fake(0)) == pytest.approx(110 * 0.993307, rel=1e-5)
     assert part.current_weight(fake(E - 1)) == pytest.approx(110 * 0.006693, rel=1e-4)
     assert StructureAwareDistillation(weight=110.0, adjust_weight=False).current_weight(fake(E - 1)) == 110.0
@@ -285,7 +286,7 @@ def test_baseline_preset_runs_the_tiny_protocol(compose_cfg, tiny_stores, tmp_pa
         overrides.append("log_every_n_steps=1")  # the first memory triple shows up at the third step
     summary = run(compose_cfg(*overrides))
     assert summary["completed_steps"] == 2 and all(r is not None for r in summary["recall_at_1"][1][:2])
-    rows = list(csv.DictReader(open(Path(summary["run_dir"]) / "logs" / "metrics.csv")))
+    rows = list(csv.DictReader((Path(summary["run_dir"]) / "logs" / "metrics.csv").read_text().splitlines()))
     col = f"loss/{TERM[name]}"
     with_term = [r for r in rows if r.get(col)]
     assert with_term and all(float(r["domain"]) >= 1 for r in with_term)  # once a previous domain exists

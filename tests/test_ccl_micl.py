@@ -31,7 +31,8 @@ def _unit(seed, b=5, d=4, dtype=torch.float64):
 # ------------------------------------------------------------------------------ CCL distribution KD
 def _distribution_loop(z, z_old, T=0.1):
     zn, zo = z.tolist(), z_old.tolist()
-    dot = lambda a, b: sum(x * y for x, y in zip(a, b))
+    def dot(a, b):
+        return sum(x * y for x, y in zip(a, b))
     total = 0.0
     for i in range(len(zn)):
         # The diagonal is multiplied by 0: logit 0, still in the softmax.
@@ -203,7 +204,8 @@ def test_projector_and_sigma_are_trained_and_saved(compose_cfg, tiny_stores):
 def test_presets_compose(compose_cfg):
     from omegaconf import OmegaConf
 
-    get = lambda n: OmegaConf.to_container(compose_cfg(f"method={n}").method, resolve=True)
+    def get(n):
+        return OmegaConf.to_container(compose_cfg(f"method={n}").method, resolve=True)
     ccl, micl, plus = (build_method(get(n)) for n in ("ccl", "micl", "micl_plus"))
     assert [p.part_name for p in ccl.parts] == ["distribution"] and ccl.replay == "sample_er"
     assert ccl.memory_policy.name == "max_replacement" and ccl.sampling == "random" and ccl.pr_on == "current"
@@ -255,8 +257,9 @@ def test_separate_forward_normalises_memory_alone_and_keeps_the_batch_order():
 
 
 def test_memory_forward_is_checked(compose_cfg):
-    from kdfplus_pl.errors import ConfigError
     from omegaconf import OmegaConf
+
+    from kdfplus_pl.errors import ConfigError
 
     cfg = OmegaConf.to_container(compose_cfg("method=ccl").method, resolve=True)
     assert build_method(cfg).memory_forward == "separate"

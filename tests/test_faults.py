@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from conftest import TINY
 
 RUN = [*TINY, "method=kdf_plus", "method.memory.num_pairs=16", "trainer.max_epochs=2", "trainer.limit_train_batches=4",

@@ -236,7 +236,7 @@ def test_kdf_plus_protocol_end_to_end(compose_cfg, tiny_stores, tmp_path):
         assert not any(k.startswith("teacher.") for k in state["module"])
     import csv
 
-    rows = [r for r in csv.DictReader(open(run_dir / "logs" / "metrics.csv")) if r.get("loss/kd")]
+    rows = [r for r in csv.DictReader((run_dir / "logs" / "metrics.csv").read_text().splitlines()) if r.get("loss/kd")]
     assert rows and all(float(r["domain"]) >= 1 for r in rows)  # KD only once a teacher exists
     assert any(r.get("loss/rehearsal") for r in rows) and any(r.get("loss/loss_head") for r in rows)
 
@@ -246,7 +246,8 @@ def test_kdf_plus_resume_after_stop_gives_same_numbers_and_memory(compose_cfg, t
     run(compose_cfg(f"output.root={tmp_path}/b", "method=kdf_plus", *TINY_MEM, "eval.untrained=false", "protocol.stop_after=2"))
     resumed = run(compose_cfg(f"output.root={tmp_path}/b", "method=kdf_plus", *TINY_MEM, "eval.untrained=false"))
     assert resumed["recall_at_1"] == ref["recall_at_1"]
-    mem = lambda s: torch.load(Path(s["run_dir"]) / "protocol" / "step_3.pt", weights_only=True)["memory"]
+    def mem(s):
+        return torch.load(Path(s["run_dir"]) / "protocol" / "step_3.pt", weights_only=True)["memory"]
     assert mem(resumed) == mem(ref)
 
 

@@ -4,7 +4,7 @@ import torch
 from kdfplus_pl.models.pointnetvlad import STN, PointNetVLAD
 from kdfplus_pl.models.pooling import GeM, NetVLADLoupe
 
-SMALL = dict(feature_dim=256, num_clusters=16)
+SMALL = {"feature_dim": 256, "num_clusters": 16}
 
 
 @pytest.fixture(autouse=True)

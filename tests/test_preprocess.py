@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+from shared_data import KITTI_DIR
 
 from kdfplus_pl.data.preprocess import (
     MIN_POINTS,
@@ -22,8 +23,6 @@ from kdfplus_pl.data.preprocess import (
     voxel_keys,
 )
 from kdfplus_pl.data.scans import read_xyzr_bin
-from shared_data import KITTI_DIR
-
 from kdfplus_pl.errors import ConfigError, DataError
 
 KITTI_GROUND_Z = -1.73  # HDL-64E mounted 1.73 m above the road in KITTI's Velodyne frame

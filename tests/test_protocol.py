@@ -24,7 +24,7 @@ def _results(summary):
 
 
 def test_results_json(full_run):
-    summary, cfg = full_run
+    summary, _cfg = full_run
     res = _results(summary)
     assert res["domains"] == ["oxford_like", "dcc_like", "riverside_like", "inhouse_like"]
     R = res["recall_at_1"]
@@ -100,7 +100,7 @@ def test_one_logger_with_protocol_level_steps(full_run):
     from pathlib import Path
 
     summary, _ = full_run
-    rows = list(csv.DictReader(open(Path(summary["run_dir"]) / "logs" / "metrics.csv")))
+    rows = list(csv.DictReader((Path(summary["run_dir"]) / "logs" / "metrics.csv").read_text().splitlines()))
     train_rows = [r for r in rows if r.get("loss/pr")]
     by_domain = {}
     for r in train_rows:
@@ -152,7 +152,7 @@ def test_finished_domains_checkpoints_are_pruned_and_the_room_estimate_covers_th
 
     from kdfplus_pl.run_guard import checkpoint_bytes
 
-    summary, cfg = full_run
+    summary, _cfg = full_run
     run_dir = Path(summary["run_dir"])
     held = {d.name: sorted(f.name for f in d.glob("*.ckpt*")) for d in sorted((run_dir / "domains").iterdir())}
     assert list(held) == ["0_oxford_like", "1_dcc_like", "2_riverside_like", "3_inhouse_like"]
@@ -182,9 +182,9 @@ def test_fast_dev_run_smoke(compose_cfg, tiny_stores, tmp_path):
 def test_resumed_run_keeps_the_logs_of_finished_domains(compose_cfg, tiny_stores, tmp_path):
     partial = run(compose_cfg(f"output.root={tmp_path}", "protocol.stop_after=2", "eval.untrained=false"))
     log_file = tmp_path / partial["run_dir"].split("/")[-1] / "logs" / "metrics.csv"
-    before = [r for r in csv.DictReader(open(log_file)) if r.get("loss/pr")]
+    before = [r for r in csv.DictReader(log_file.read_text().splitlines()) if r.get("loss/pr")]
     run(compose_cfg(f"output.root={tmp_path}", "eval.untrained=false"))
-    after = [r for r in csv.DictReader(open(log_file)) if r.get("loss/pr")]
+    after = [r for r in csv.DictReader(log_file.read_text().splitlines()) if r.get("loss/pr")]
     domains = sorted({int(float(r["domain"])) for r in after})
     assert domains == [0, 1, 2, 3]
     assert [r["loss/pr"] for r in after[: len(before)]] == [r["loss/pr"] for r in before]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from omegaconf import OmegaConf
+from shared_data import SHARED, SSC_DIR
 
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.data.preprocess import crop_range, remove_ground_ransac
@@ -17,8 +18,6 @@ from kdfplus_pl.data.scans import read_xyzr_bin
 from kdfplus_pl.data.sources import make_source
 from kdfplus_pl.data.sources.layout import read_pose_table
 from kdfplus_pl.data.tuples import build_tuples
-
-from shared_data import SHARED, SSC_DIR
 
 KITTI_ROOT = SHARED / "scancontext_kitti00"
 POSES = KITTI_ROOT / "fast_evaluator" / "00.csv"

@@ -7,6 +7,7 @@ import pickle
 import numpy as np
 import pytest
 import torch
+from miniatures import write_kitti, write_mulran, write_pnv_benchmark
 from omegaconf import OmegaConf
 
 from kdfplus_pl.data.prepare import check_counts, prepare_domain
@@ -15,8 +16,6 @@ from kdfplus_pl.data.sources.legacy_pickle import load_pickle
 from kdfplus_pl.data.store import load_or_none
 from kdfplus_pl.errors import ConfigError, DataError
 from kdfplus_pl.protocol import domain_recall
-
-from miniatures import write_kitti, write_mulran, write_pnv_benchmark
 
 POINTS = 64  # the miniatures' clouds: small, so the tests are quick
 
@@ -131,8 +130,8 @@ def test_inhouse_layout_scores_three_regions(compose_cfg, tmp_path):
 
 def test_pnv_bad_inputs_name_the_file(compose_cfg, tmp_path):
     info = write_pnv_benchmark(tmp_path / "oxford", runs=2, places=6, points=POINTS)
-    base = dict(root=str(tmp_path), test_regions=info["test_regions"], region_half_width=20.0,
-                points_per_submap=POINTS, groups=[{"name": "oxford", "runs": [0, 1]}])
+    base = {"root": str(tmp_path), "test_regions": info["test_regions"], "region_half_width": 20.0,
+                "points_per_submap": POINTS, "groups": [{"name": "oxford", "runs": [0, 1]}]}
     run0 = tmp_path / "oxford" / info["runs"][0]
     (run0 / info["test_csv"]).unlink()
     with pytest.raises(DataError, match=rf"{run0}.*has no {info['test_csv']}"):
@@ -185,7 +184,7 @@ def test_mulran_pose_matching_and_bad_poses(compose_cfg, tmp_path):
     write_mulran(tmp_path / "MulRan", sequences=("01", "02"), layout="official", frames=24)
     d = _domain(compose_cfg, "dcc", root=str(tmp_path), test_sequences=["02"], exclusion_s=20)
     src = make_source(**d["source"])
-    files, pos, t = src.read_sequence("01")
+    files, _pos, t = src.read_sequence("01")
     assert len(files) == 24 and np.allclose(np.diff(t), 5.0)
     # a scan far from every pose time is dropped, not matched to a wrong pose
     lone = tmp_path / "MulRan/DCC01/Ouster" / f"{int(t[-1] * 1e9) + 3 * 10**9}.bin"

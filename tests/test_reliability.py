@@ -18,9 +18,8 @@ ONE = ["protocol.stop_after=1", "eval.untrained=false", "logger=none"]
 
 
 def test_second_run_on_the_same_folder_refuses(compose_cfg, tiny_stores, tmp_path):
-    with RunLock(tmp_path / "run"):
-        with pytest.raises(RunInUse, match=rf"{tmp_path / 'run'} is in use by another run \(pid \d+ on"):
-            run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}"))
+    with RunLock(tmp_path / "run"), pytest.raises(RunInUse, match=rf"{tmp_path / 'run'} is in use by another run \(pid \d+ on"):
+        run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}"))
     summary = run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}"))  # released: it runs
     assert summary["completed_steps"] == 1
 

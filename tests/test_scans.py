@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import KITTI_DIR, NCLT_DIR, SHARED, SSC_DIR
 
 from kdfplus_pl.data.scans import (
     NCLT_DTYPE,
@@ -15,10 +16,7 @@ from kdfplus_pl.data.scans import (
     read_pointnetvlad_bin,
     read_xyzr_bin,
 )
-from shared_data import SHARED, KITTI_DIR, NCLT_DIR, SSC_DIR
-
 from kdfplus_pl.errors import DataError, KdfError
-
 
 
 def _need(path: Path) -> Path:
@@ -52,8 +50,8 @@ def test_real_kitti_scans_load():
         assert len(pts) * 16 == f.stat().st_size
         assert np.isfinite(pts).all()
         assert np.abs(pts[:, :3]).max() <= 100.0
-        assert -12.0 < pts[:, 2].min() and pts[:, 2].max() < 5.0  # z: ground ~-1.7 m, nothing far above
-        assert 0.0 <= pts[:, 3].min() and pts[:, 3].max() <= 1.0  # reflectance in [0, 1]
+        assert pts[:, 2].min() > -12.0 and pts[:, 2].max() < 5.0  # z: ground ~-1.7 m, nothing far above
+        assert pts[:, 3].min() >= 0.0 and pts[:, 3].max() <= 1.0  # reflectance in [0, 1]
         # exactly the raw float32 records, in order
         np.testing.assert_array_equal(pts, np.fromfile(f, dtype="<f4").reshape(-1, 4))
 
@@ -163,8 +161,8 @@ def test_real_nclt_scan_decodes_to_metres():
     r = np.linalg.norm(xyz, axis=1)
     assert 75.0 < r.max() < 85.0  # HDL-32E, the provenance check found 80.4 m
     z = xyz[:, 2]
-    assert -25.0 < z.min() and z.max() < 5.0 and abs(np.median(z)) < 3.0
-    assert 0 <= pts[:, 3].min() and pts[:, 3].max() <= 255
+    assert z.min() > -25.0 and z.max() < 5.0 and abs(np.median(z)) < 3.0
+    assert pts[:, 3].min() >= 0 and pts[:, 3].max() <= 255
     # Geometry check of scale and offset: HDL-32E laser 0 is the steepest beam
     # (-30.67 deg nominal), so its returns have |z| / horizontal range ~ tan(30 deg).
     laser = np.fromfile(f, dtype=NCLT_DTYPE)["l"]

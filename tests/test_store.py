@@ -18,20 +18,20 @@ def _write_small_store(root, positions=None, runs=None, **kw):
         positions = np.concatenate([np.stack([np.arange(20) * 4.0, np.zeros(20)], 1)] * 2) + rng.normal(0, 0.5, (40, 2))
     n = len(positions)
     runs = np.repeat([0, 1], n // 2) if runs is None else runs
-    args = dict(
-        name="toy",
-        clouds=rng.uniform(-1, 1, (n, 16, 3)).astype(np.float32),
-        positions=positions,
-        runs=runs,
-        timestamps=np.arange(n, dtype=float),
-        train_mask=positions[:, 0] < 50,
-        eval_mask=np.ones(n, bool),
-        query_mask=positions[:, 0] >= 50,
-        thresholds=Thresholds(10, 20, 10),
-        source={"kind": "toy"},
-        preprocess={},
-        fingerprint="abc",
-    )
+    args = {
+        "name": "toy",
+        "clouds": rng.uniform(-1, 1, (n, 16, 3)).astype(np.float32),
+        "positions": positions,
+        "runs": runs,
+        "timestamps": np.arange(n, dtype=float),
+        "train_mask": positions[:, 0] < 50,
+        "eval_mask": np.ones(n, bool),
+        "query_mask": positions[:, 0] >= 50,
+        "thresholds": Thresholds(10, 20, 10),
+        "source": {"kind": "toy"},
+        "preprocess": {},
+        "fingerprint": "abc",
+    }
     args.update(kw)
     return DomainStore.write(root, **args)
 

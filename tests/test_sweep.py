@@ -348,7 +348,7 @@ def test_the_last_step_is_reported_but_never_pruned(tmp_path, monkeypatch):
 
 # ----------------------------------------------------------------- 6: summary / reap on a wrong root
 def test_summary_and_reap_on_a_wrong_root_refuse_and_create_nothing(tmp_path, capsys):
-    spec, storage, root = _simple(tmp_path)
+    spec, storage, _root = _simple(tmp_path)
     sweep.open_study(spec, storage).ask(spec["space"])
     wrong = tmp_path / "wrong"
     for command in ("summary", "reap"):

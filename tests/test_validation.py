@@ -83,7 +83,7 @@ def test_single_session_keeps_the_sequences_with_a_revisit_in_the_region():
     n = 200  # two sequences, each driving a 60 m circle twice, a frame every 5 s (a lap: 500 s)
     a = 2 * np.pi * np.arange(n) / 100
     lap = np.column_stack([60 * np.cos(a), 60 * np.sin(a)])
-    pos = np.concatenate([lap, lap + [0, 500.0]])  # the second sequence far away
+    pos = np.concatenate([lap, lap + np.array([0, 500.0])])  # the second sequence far away
     run = np.repeat([0, 1], n)
     t = np.tile(np.arange(n) * 5.0, 2)
     ev = {"kind": "single_session", "groups": ["x"], "exclusion_s": 90.0}

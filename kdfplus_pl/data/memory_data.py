@@ -25,7 +25,7 @@ Two ways memory meets the current batch:
 
 from __future__ import annotations
 
-from typing import Iterator, Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch

@@ -24,17 +24,17 @@ import numpy as np
 from kdfplus_pl.errors import ConfigError, DataError
 
 __all__ = [
-    "MIN_POINTS",
     "MAX_GROUND_TILT_DEG",
+    "MIN_POINTS",
     "PreprocessConfig",
     "crop_range",
-    "remove_ground_ransac",
-    "voxel_downsample",
-    "voxel_count",
-    "voxel_keys",
     "downsample_to_count",
     "normalise_unit",
     "preprocess_scan",
+    "remove_ground_ransac",
+    "voxel_count",
+    "voxel_downsample",
+    "voxel_keys",
 ]
 
 # Below this many points a scan carries no usable place signature.
@@ -61,7 +61,7 @@ class PreprocessConfig:
     voxel_size: float | None = None  # None: search the smallest voxel leaving <= num_points
     normalise: str = "max_abs"  # centre on the mean, scale by max |coord| -> [-1, 1]; "none" keeps metres
 
-    def validate(self) -> "PreprocessConfig":
+    def validate(self) -> PreprocessConfig:
         """Raise ConfigError naming the key, value, allowed range and fix; return self."""
 
         def bad(key: str, allowed: str, fix: str) -> ConfigError:
@@ -244,7 +244,7 @@ def _centroids(points: np.ndarray, lab: np.ndarray, m: int) -> np.ndarray:
     return out
 
 
-def voxel_downsample(points: np.ndarray, voxel: float, _grid: "_Grid | None" = None) -> np.ndarray:
+def voxel_downsample(points: np.ndarray, voxel: float, _grid: _Grid | None = None) -> np.ndarray:
     """One point per occupied voxel of the grid floor(xyz / voxel): the centroid of
     its points (every column is averaged). Output order follows the voxel index."""
     if not voxel > 0:

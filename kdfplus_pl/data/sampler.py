@@ -21,7 +21,8 @@ Lightning's own DistributedSampler cannot go into a batch sampler, so the protoc
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 from torch.utils.data import DataLoader, Sampler

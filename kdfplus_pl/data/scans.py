@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import os
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -27,13 +27,13 @@ from kdfplus_pl.errors import DataError
 
 __all__ = [
     "NCLT_DTYPE",
-    "NCLT_SCALE",
     "NCLT_OFFSET",
+    "NCLT_SCALE",
     "READERS",
-    "read_xyzr_bin",
-    "read_pointnetvlad_bin",
-    "read_nclt_bin",
     "read_mulran_npy",
+    "read_nclt_bin",
+    "read_pointnetvlad_bin",
+    "read_xyzr_bin",
 ]
 
 NCLT_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("z", "<u2"), ("i", "u1"), ("l", "u1")])

@@ -238,7 +238,7 @@ class DomainStore:
             "val_query": split.val_mask[val_idx],
             "val_group": split.val_group[val_idx],
         }
-        if len(arrays["eval_group"]) and not (0 <= arrays["eval_group"].min() and
+        if len(arrays["eval_group"]) and not (arrays["eval_group"].min() >= 0 and
                                               arrays["eval_group"].max() < len(evaluation["groups"])):
             raise DataError(f"domain '{name}': eval_group ids must index evaluation groups {evaluation['groups']}.")
         for key in ("positions", "runs", "timestamps"):

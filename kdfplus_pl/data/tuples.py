@@ -33,7 +33,7 @@ class Csr:
         return len(self.ptr) - 1
 
     @classmethod
-    def from_lists(cls, lists) -> "Csr":
+    def from_lists(cls, lists) -> Csr:
         counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
         ptr = np.zeros(len(lists) + 1, dtype=np.int64)
         np.cumsum(counts, out=ptr[1:])

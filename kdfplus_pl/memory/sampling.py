@@ -48,7 +48,7 @@ def successive_sample(weights: np.ndarray, k: int, rng: np.random.Generator) -> 
 
 
 def choose_partners(anchors: np.ndarray, positives: Csr, rng: np.random.Generator) -> np.ndarray:
-    used = set(int(a) for a in anchors)
+    used = {int(a) for a in anchors}
     partners = []
     for a in anchors:
         pos = positives.row(int(a))

@@ -11,15 +11,15 @@ Fine-tuning is the empty composition.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import torch
 
+PARTS: dict[str, type[MethodPart]] = {}
 
-PARTS: dict[str, type["MethodPart"]] = {}
 
-
-def register_part(name: str) -> Callable[[type["MethodPart"]], type["MethodPart"]]:
+def register_part(name: str) -> Callable[[type[MethodPart]], type[MethodPart]]:
     def deco(cls: type[MethodPart]) -> type[MethodPart]:
         if name in PARTS:
             raise ValueError(f"method part {name!r} registered twice")

@@ -11,6 +11,9 @@ import difflib
 from dataclasses import dataclass, field
 from typing import Any
 
+from kdfplus_pl.errors import ConfigError, build_registered
+from kdfplus_pl.memory.policies import make_policy
+
 # Importing the part modules registers them.
 from kdfplus_pl.methods import ccl as _ccl  # noqa: F401
 from kdfplus_pl.methods import distill as _distill  # noqa: F401
@@ -20,8 +23,6 @@ from kdfplus_pl.methods import lwf as _lwf  # noqa: F401
 from kdfplus_pl.methods import micl as _micl  # noqa: F401
 from kdfplus_pl.methods import rehearsal as _rehearsal  # noqa: F401
 from kdfplus_pl.methods import structure as _structure  # noqa: F401
-from kdfplus_pl.errors import ConfigError, build_registered
-from kdfplus_pl.memory.policies import make_policy
 from kdfplus_pl.methods.base import PARTS, MethodPart
 
 # sample_er: CCL's individual memory clouds; pairs_er_mix: MICL's separate memory batch of pairs (the er sampler).

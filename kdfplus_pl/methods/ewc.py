@@ -20,7 +20,7 @@ did, and restores the running statistics afterwards. λ = 100 (InCloud's configu
 
 from __future__ import annotations
 
-from typing import Iterable, Iterator
+from collections.abc import Iterable, Iterator
 
 import torch
 
@@ -143,6 +143,7 @@ class EWC(MethodPart):
         return {"fisher": self.fisher, "theta": self.theta, "pending": self.pending}
 
     def load_state_dict(self, state):
-        clone = lambda d: None if d is None else {k: v.detach().clone() for k, v in d.items()}
+        def clone(d):
+            return None if d is None else {k: v.detach().clone() for k, v in d.items()}
         self.fisher, self.theta = clone(state.get("fisher")), clone(state.get("theta"))
         self.pending = bool(state.get("pending", False))

@@ -20,7 +20,8 @@ Oxford config switches it off) on Cartesian 0.01 voxels; docs/backbones.md lists
 
 from __future__ import annotations
 
-from typing import Sequence
+import itertools
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -31,12 +32,12 @@ from kdfplus_pl.models.pointnetvlad import STN, pointwise
 from kdfplus_pl.models.sparse import SparseTensor, quantize_batch
 from kdfplus_pl.models.sparse.kernel_map import cached_pairs
 
-__all__ = ["CASSPR", "PointBranch", "Attention", "CrossAttentionEncoder", "LightweightSelfAttention"]
+__all__ = ["CASSPR", "Attention", "CrossAttentionEncoder", "LightweightSelfAttention", "PointBranch"]
 
 
 def _mlp(widths: Sequence[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+    for i, (a, b) in enumerate(itertools.pairwise(widths)):
         layers.append(nn.Linear(a, b))
         if i < len(widths) - 2:
             layers.append(nn.ReLU(inplace=True))

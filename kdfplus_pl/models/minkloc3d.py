@@ -16,7 +16,7 @@ says: the global feature after GeM.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import nn

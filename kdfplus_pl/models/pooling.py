@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["GeM", "GatingContext", "NetVLADLoupe", "rows_for_gem"]
+__all__ = ["GatingContext", "GeM", "NetVLADLoupe", "rows_for_gem"]
 
 
 def rows_for_gem(x: torch.Tensor, gem_rows: torch.Tensor | bool) -> torch.Tensor | None:

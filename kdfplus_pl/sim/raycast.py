@@ -40,7 +40,7 @@ class Primitives:
     crown: np.ndarray
 
     @staticmethod
-    def empty() -> "Primitives":
+    def empty() -> Primitives:
         return Primitives(np.zeros((0, 8), np.float32), np.zeros((0, 5), np.float32), np.zeros((0, 6), np.float32))
 
     def __len__(self) -> int:
@@ -52,7 +52,7 @@ class Primitives:
         radii = np.concatenate([np.hypot(self.box[:, 4], self.box[:, 5]), self.cylinder[:, 2], self.crown[:, 3]])
         return centres, radii
 
-    def take(self, keep: np.ndarray) -> "Primitives":
+    def take(self, keep: np.ndarray) -> Primitives:
         """The primitives where ``keep`` (a mask in :meth:`bounds` order) is true."""
         nb, nc = len(self.box), len(self.cylinder)
         return Primitives(self.box[keep[:nb]], self.cylinder[keep[nb:nb + nc]], self.crown[keep[nb + nc:]])

@@ -15,8 +15,8 @@ push-broom line is cast only against the primitives its scan plane cuts.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

@@ -25,13 +25,21 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from kdfplus_pl.data.sources.files import ScanFile, preprocess_files
-from kdfplus_pl.data.sources.layout import sequence_name, child_ci, find_root, match_timestamps, read_pose_table, sequence_arrays
+from kdfplus_pl.data.sources.layout import (
+    child_ci,
+    find_root,
+    match_timestamps,
+    read_pose_table,
+    sequence_arrays,
+    sequence_name,
+)
 from kdfplus_pl.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)

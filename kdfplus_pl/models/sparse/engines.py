@@ -26,7 +26,7 @@ import torch
 from kdfplus_pl.models.sparse.kernel_map import cached_pairs, downsample
 from kdfplus_pl.models.sparse.tensor import SparseTensor
 
-__all__ = ["ENGINE_NAMES", "TorchEngine", "SpconvEngine", "check_engine_name", "resolve_engine", "spconv_available"]
+__all__ = ["ENGINE_NAMES", "SpconvEngine", "TorchEngine", "check_engine_name", "resolve_engine", "spconv_available"]
 
 ENGINE_NAMES = ("auto", "torch", "spconv")
 

@@ -13,7 +13,7 @@ import torch
 
 from kdfplus_pl.models.sparse.tensor import CoordinateManager, encode
 
-__all__ = ["kernel_offsets", "neighbour_table", "cached_pairs", "downsample"]
+__all__ = ["cached_pairs", "downsample", "kernel_offsets", "neighbour_table"]
 
 
 def kernel_offsets(kernel_size: int, device=None) -> torch.Tensor:

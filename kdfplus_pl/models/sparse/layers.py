@@ -16,7 +16,7 @@ from kdfplus_pl.models.pooling import clamp_pow
 from kdfplus_pl.models.sparse.engines import check_engine_name, resolve_engine
 from kdfplus_pl.models.sparse.tensor import SparseTensor
 
-__all__ = ["set_engine", "SparseConv3d", "SparseConvTranspose3d", "SparseBatchNorm", "SparseReLU", "BasicBlock", "SparseGeM"]
+__all__ = ["BasicBlock", "SparseBatchNorm", "SparseConv3d", "SparseConvTranspose3d", "SparseGeM", "SparseReLU", "set_engine"]
 
 
 def set_engine(model: nn.Module, engine: str) -> None:

@@ -109,12 +109,12 @@ class SparseTensor:
     def batch_size(self) -> int:
         return self.manager.batch_size
 
-    def replace(self, feats: torch.Tensor) -> "SparseTensor":
+    def replace(self, feats: torch.Tensor) -> SparseTensor:
         if feats.shape[0] != self.feats.shape[0]:
             raise ValueError(f"{feats.shape[0]} feature rows for {self.feats.shape[0]} voxels")
         return SparseTensor(feats, self.stride, self.manager)
 
-    def __add__(self, other: "SparseTensor") -> "SparseTensor":
+    def __add__(self, other: SparseTensor) -> SparseTensor:
         if other.manager is not self.manager or other.stride != self.stride:
             raise ValueError("adding sparse tensors needs the same coordinates (manager and stride)")
         return self.replace(self.feats + other.feats)
