@@ -40,9 +40,17 @@ class StepTimer(L.Callback):
 
 def fit_timed(module, datamodule, steps: int = 12, warmup: int = 2) -> StepTimer:
     timer = StepTimer(warmup)
-    trainer = L.Trainer(max_epochs=1, limit_train_batches=steps, accelerator="auto", devices=1, logger=False,
-                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-                        callbacks=[timer])
+    trainer = L.Trainer(
+        max_epochs=1,
+        limit_train_batches=steps,
+        accelerator="auto",
+        devices=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[timer],
+    )
     trainer.fit(module, datamodule=datamodule)
     return timer
 

@@ -32,8 +32,9 @@ from kdfplus_pl.protocol import build_module
 
 def main(overrides: list[str]) -> None:
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        cfg = compose("train", overrides=["experiment=results", "method=kdf_plus", "method.fusion.alpha=auto",
-                                          *overrides])
+        cfg = compose(
+            "train", overrides=["experiment=results", "method=kdf_plus", "method.fusion.alpha=auto", *overrides]
+        )
     stores = [prepare_domain(d, cfg.data) for d in domain_configs(cfg)][:3]
     L.seed_everything(0, verbose=False)
     module = build_module(cfg)
@@ -45,8 +46,13 @@ def main(overrides: list[str]) -> None:
         buffer.add(d, a, p)
     fusion = next(p for p in module.parts if isinstance(p, KnowledgeFusion))
     store = stores[2]
-    train = EvalSet("train", store.train_idx, np.ones(len(store.train_idx), bool),
-                    np.zeros(len(store.train_idx), np.int32), store.evaluation)
+    train = EvalSet(
+        "train",
+        store.train_idx,
+        np.ones(len(store.train_idx), bool),
+        np.zeros(len(store.train_idx), np.int32),
+        store.evaluation,
+    )
     loader = DomainDataModule(store, 2, eval_batch_size=cfg.eval.batch_size).eval_dataloader(train)
     module.embed(loader)  # warm-up
     t0 = time.perf_counter()
@@ -57,10 +63,14 @@ def main(overrides: list[str]) -> None:
     t0 = time.perf_counter()
     chosen = fusion.choose(module, selection, 2, cfg.eval.batch_size)
     search = time.perf_counter() - t0
-    print(f"backbone {cfg.backbone.name}: one inference pass over the {len(store.train_idx)} training clouds of "
-          f"'{store.name}' {epoch:.2f} s")
-    print(f"alpha search over {len(fusion.grid)} weights, {clouds} clouds each (memory + validation): {search:.2f} s "
-          f"= {search / epoch:.2f} inference passes (chose alpha={chosen['alpha']})")
+    print(
+        f"backbone {cfg.backbone.name}: one inference pass over the {len(store.train_idx)} training clouds of "
+        f"'{store.name}' {epoch:.2f} s"
+    )
+    print(
+        f"alpha search over {len(fusion.grid)} weights, {clouds} clouds each (memory + validation): {search:.2f} s "
+        f"= {search / epoch:.2f} inference passes (chose alpha={chosen['alpha']})"
+    )
 
 
 if __name__ == "__main__":

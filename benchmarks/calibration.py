@@ -29,7 +29,10 @@ def _load(run: Path) -> dict:
     path = run if run.suffix == ".json" else run / "results.json"  # a run directory or a collected summary
     r = json.loads(path.read_text())
     if SPLIT == "val":
-        r = {**r, **{k: r["val"][k] for k in ("recall_at_1", "mean_recall_at_1", "forgetting", "untrained_recall_at_1")}}
+        r = {
+            **r,
+            **{k: r["val"][k] for k in ("recall_at_1", "mean_recall_at_1", "forgetting", "untrained_recall_at_1")},
+        }
     return r
 
 
@@ -47,7 +50,7 @@ def _last_epoch_stats(run: Path, T: int) -> tuple[list[float], list[float]]:
             active.append(float("nan"))
             norm.append(float("nan"))
             continue
-        tail = steps[-max(len(steps) // 8, 1):]  # the last eighth of the domain's logged steps
+        tail = steps[-max(len(steps) // 8, 1) :]  # the last eighth of the domain's logged steps
         active.append(float(np.mean([float(r["triplets/active_fraction"]) for r in tail])))
         norm.append(float(np.mean([float(r["embedding_norm"]) for r in tail])))
     return active, norm
@@ -78,19 +81,25 @@ def table(runs: list[Path], joint: list[Path]) -> str:
     ]
     for t, n in enumerate(names):
         diag, final = R[:, t, t], R[:, -1, t]
-        lines.append(f"| {n} | {_ms(untrained[:, t])} | {_ms(diag)} | {_ms(final)} | {_ms(diag - final)} | "
-                     f"{_ms(joint_R[:, t])} | {_ms(active[:, t])} | {_ms(norm[:, t])} |")
+        lines.append(
+            f"| {n} | {_ms(untrained[:, t])} | {_ms(diag)} | {_ms(final)} | {_ms(diag - final)} | "
+            f"{_ms(joint_R[:, t])} | {_ms(active[:, t])} | {_ms(norm[:, t])} |"
+        )
     lines += [
         "",
         f"mR@1 {_ms([r['mean_recall_at_1'] for r in res])}, Forgetting {_ms([r['forgetting'] for r in res])}; "
         f"joint mR@1 {_ms(joint_R.mean(axis=1))}; untrained mean {_ms(untrained.mean(axis=1))}.",
         f"Wall time per run: {_ms([r.get('wall_time_s', np.nan) for r in res])} s.",
         "",
-        "Probe row (docs/benchmark.md): fine-tuning F " + _ms([r["forgetting"] for r in res]) +
-        "; joint − fine-tuning " + (_ms([joint_R.mean() - r["mean_recall_at_1"] for r in res]) if joint else "–") +
-        "; own-domain R@1 (lowest domain) " + _ms(np.nanmin(np.nanmean(R[:, range(T), range(T)], axis=0, keepdims=True), axis=1)) +
-        "; trained own-domain minus untrained (smallest) " +
-        _ms([np.nanmin(np.diagonal(R[k]) - untrained[k]) for k in range(len(res))]) + ".",
+        "Probe row (docs/benchmark.md): fine-tuning F "
+        + _ms([r["forgetting"] for r in res])
+        + "; joint − fine-tuning "
+        + (_ms([joint_R.mean() - r["mean_recall_at_1"] for r in res]) if joint else "–")
+        + "; own-domain R@1 (lowest domain) "
+        + _ms(np.nanmin(np.nanmean(R[:, range(T), range(T)], axis=0, keepdims=True), axis=1))
+        + "; trained own-domain minus untrained (smallest) "
+        + _ms([np.nanmin(np.diagonal(R[k]) - untrained[k]) for k in range(len(res))])
+        + ".",
     ]
     return "\n".join(lines)
 

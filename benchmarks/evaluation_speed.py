@@ -29,8 +29,9 @@ from _timing import median_time
 
 
 def bare_torch(q: torch.Tensor, db: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
-    return torch.cat([torch.cdist(q[s:s + chunk], db).topk(1, dim=1, largest=False).indices
-                      for s in range(0, len(q), chunk)])
+    return torch.cat(
+        [torch.cdist(q[s : s + chunk], db).topk(1, dim=1, largest=False).indices for s in range(0, len(q), chunk)]
+    )
 
 
 def set_hit_count(neighbours: np.ndarray, positives) -> int:
@@ -60,7 +61,10 @@ def main(argv=None) -> None:
     positives = [truth.row(n + i)[truth.row(n + i) < n] for i in range(n)]
     qt, dbt = torch.from_numpy(q), torch.from_numpy(db)
 
-    timings = {"recall_at_k (R@1)": lambda: recall_at_k(qt, dbt, positives, 1), "bare torch cdist+topk": lambda: bare_torch(qt, dbt)}
+    timings = {
+        "recall_at_k (R@1)": lambda: recall_at_k(qt, dbt, positives, 1),
+        "bare torch cdist+topk": lambda: bare_torch(qt, dbt),
+    }
     try:
         import faiss
 
@@ -82,9 +86,11 @@ def main(argv=None) -> None:
     for name, t in med.items():
         print(f"  {name:28s} {t:8.3f} s")
     bare = min(t for name, t in med.items() if name.startswith("bare"))
-    print(f"  Recall@1 / fastest bare search = {med['recall_at_k (R@1)'] / bare:.2f}  (target <= 1.2); "
-          f"with the earlier set-based hit test it would be "
-          f"{(med['recall_at_k (R@1)'] - med['hit test only, vectorised (now)'] + med['hit test only, Python sets (before)']) / bare:.2f}")
+    print(
+        f"  Recall@1 / fastest bare search = {med['recall_at_k (R@1)'] / bare:.2f}  (target <= 1.2); "
+        f"with the earlier set-based hit test it would be "
+        f"{(med['recall_at_k (R@1)'] - med['hit test only, vectorised (now)'] + med['hit test only, Python sets (before)']) / bare:.2f}"
+    )
     assert _hit_counts(nn1, positives, [1])[0] == set_hit_count(nn1, positives)
 
     # The protocol's scoring of one domain: 4 runs of n/2 scans (half of them queries), all pairs.

@@ -99,8 +99,15 @@ def compile_dense_parts(module: ContinualLPRModule) -> None:
     module.criterion.triplet_losses = torch.compile(module.criterion.triplet_losses, dynamic=True)
 
 
-def kdf_plus_run(engine: str, stores, device: torch.device, steps: int, batch: int, precision: str = "32-true",
-                 compile_dense: bool = False) -> dict:
+def kdf_plus_run(
+    engine: str,
+    stores,
+    device: torch.device,
+    steps: int,
+    batch: int,
+    precision: str = "32-true",
+    compile_dense: bool = False,
+) -> dict:
     method_cfg = load_yaml(ROOT / "conf" / "method" / "kdf_plus.yaml")
     method_cfg["memory"]["num_pairs"] = min(method_cfg["memory"]["num_pairs"], 32)  # tiny domains
     L.seed_everything(0, verbose=False)
@@ -133,8 +140,9 @@ def kdf_plus_run(engine: str, stores, device: torch.device, steps: int, batch: i
     return out
 
 
-def dense_check(device: torch.device, batch: int, num_points: int, steps: int, compile_: bool,
-                small: bool) -> list[str]:
+def dense_check(
+    device: torch.device, batch: int, num_points: int, steps: int, compile_: bool, small: bool
+) -> list[str]:
     """PointNetVLAD's training step: fp32 eager, bf16 autocast, and each through torch.compile."""
     variants = [("fp32", False, None), ("bf16-mixed", False, torch.bfloat16)]
     if compile_:
@@ -176,8 +184,10 @@ def dense_check(device: torch.device, batch: int, num_points: int, steps: int, c
             continue
         base = base or sec
         peak = f", peak {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB" if device.type == "cuda" else ""
-        lines.append(f"dense {name}: step {sec:.4f} s, {batch / sec:.1f} clouds/s, speed-up {base / sec:.2f}x "
-                     f"vs fp32 eager, first step {first:.1f} s{peak}, descriptor difference {diff:.1e}")
+        lines.append(
+            f"dense {name}: step {sec:.4f} s, {batch / sec:.1f} clouds/s, speed-up {base / sec:.2f}x "
+            f"vs fp32 eager, first step {first:.1f} s{peak}, descriptor difference {diff:.1e}"
+        )
     return lines
 
 
@@ -202,8 +212,9 @@ def main() -> None:
     ap.add_argument("--dense-batch", type=int, default=16, help="clouds per step of the dense check")
     ap.add_argument("--dense-steps", type=int, default=10, help="timed steps per variant of the dense check")
     ap.add_argument("--dense-small", action="store_true", help="a small PointNetVLAD (to try the script)")
-    ap.add_argument("--precisions", default="32-true,bf16-mixed",
-                    help="Lightning precisions of the KDF+ runs (fp32 always first)")
+    ap.add_argument(
+        "--precisions", default="32-true,bf16-mixed", help="Lightning precisions of the KDF+ runs (fp32 always first)"
+    )
     ap.add_argument("--no-compile", action="store_true", help="leave torch.compile out of both checks")
     args = ap.parse_args()
 
@@ -225,7 +236,9 @@ def main() -> None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 diff = forward_check(engine, clouds, device)
-                print(f"engine {engine}: forward on {device.type} vs CPU reference, largest relative difference {diff:.2e}")
+                print(
+                    f"engine {engine}: forward on {device.type} vs CPU reference, largest relative difference {diff:.2e}"
+                )
                 if engine == "spconv" and device.type == "cpu":
                     print("engine spconv: no training on the CPU (its CPU backward needs CUDA)")
                     continue
@@ -233,8 +246,10 @@ def main() -> None:
                     try:
                         res = kdf_plus_run(engine, stores, device, args.steps, args.batch, precision, compiled)
                     except Exception as err:  # a failing variant is a finding; the check goes on
-                        print(f"engine {engine}: KDF+ on MinkLoc3D, {label}: failed "
-                              f"({type(err).__name__}: {str(err).splitlines()[0][:200]})")
+                        print(
+                            f"engine {engine}: KDF+ on MinkLoc3D, {label}: failed "
+                            f"({type(err).__name__}: {str(err).splitlines()[0][:200]})"
+                        )
                         continue
                     if precision == "32-true" and not compiled:
                         base_rate[engine] = res["domain2_clouds_per_s"]
@@ -243,10 +258,13 @@ def main() -> None:
                     print(f"engine {engine}: KDF+ on MinkLoc3D, {label}: " + ", ".join(
                         f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in res.items())
                         + speedup, flush=True)  # fmt: skip
-    print(f"dense check: PointNetVLAD{' (small)' if args.dense_small else ''}, {args.dense_batch} x "
-          f"{args.num_points} points, median of {args.dense_steps} steps")
-    for line in dense_check(device, args.dense_batch, args.num_points, args.dense_steps, not args.no_compile,
-                            args.dense_small):
+    print(
+        f"dense check: PointNetVLAD{' (small)' if args.dense_small else ''}, {args.dense_batch} x "
+        f"{args.num_points} points, median of {args.dense_steps} steps"
+    )
+    for line in dense_check(
+        device, args.dense_batch, args.num_points, args.dense_steps, not args.no_compile, args.dense_small
+    ):
         print(line, flush=True)
     print(f"total {time.perf_counter() - t0:.0f} s")
 

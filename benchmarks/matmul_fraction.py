@@ -86,7 +86,9 @@ def main(argv=None) -> None:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--points", type=int, default=4096)
     p.add_argument("--profile", action="store_true")
-    p.add_argument("--before", action="store_true", help="also time the STN as first written (ReLU over every point, then amax)")
+    p.add_argument(
+        "--before", action="store_true", help="also time the STN as first written (ReLU over every point, then amax)"
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -111,17 +113,25 @@ def main(argv=None) -> None:
             t_before = median_time(lambda: step(model, opt, clouds), args.reps)
 
     rate = flops / t_step / 1e9
-    print(f"PointNetVLAD (published sizes), {args.batch} clouds x {args.points} points, "
-          f"{args.threads} thread(s), torch {torch.__version__}")
-    print(f"  counted FLOPs per training step: {flops / 1e9:.1f} GFLOP as published ({flops_now / 1e9:.1f} GFLOP "
-          "computed here: the STNs' fused max layers skip the mostly-zero part of their backward)")
+    print(
+        f"PointNetVLAD (published sizes), {args.batch} clouds x {args.points} points, "
+        f"{args.threads} thread(s), torch {torch.__version__}"
+    )
+    print(
+        f"  counted FLOPs per training step: {flops / 1e9:.1f} GFLOP as published ({flops_now / 1e9:.1f} GFLOP "
+        "computed here: the STNs' fused max layers skip the mostly-zero part of their backward)"
+    )
     print(f"  step time (median of {args.reps}): {t_step:.3f} s  = {args.batch / t_step:.2f} clouds/s")
     print(f"  achieved: {rate:.1f} GFLOP/s; machine GEMM limit: {gemm:.1f} GFLOP/s ({n}x{n} float32 matmul)")
-    print(f"  fraction of the GEMM limit: {rate / gemm:.2f}  (target >= 0.35; the published step's FLOPs over "
-          f"this step's time; {flops_now / t_step / 1e9 / gemm:.2f} with the FLOPs actually computed)")
+    print(
+        f"  fraction of the GEMM limit: {rate / gemm:.2f}  (target >= 0.35; the published step's FLOPs over "
+        f"this step's time; {flops_now / t_step / 1e9 / gemm:.2f} with the FLOPs actually computed)"
+    )
     if args.before:
-        print(f"  before (STN: ReLU over every point, then max): {t_before:.3f} s, fraction "
-              f"{flops / t_before / 1e9 / gemm:.2f}; now / before = {t_step / t_before:.2f}")
+        print(
+            f"  before (STN: ReLU over every point, then max): {t_before:.3f} s, fraction "
+            f"{flops / t_before / 1e9 / gemm:.2f}; now / before = {t_step / t_before:.2f}"
+        )
 
     if args.profile:
         from torch.profiler import ProfilerActivity, profile

@@ -26,8 +26,10 @@ from kdfplus_pl.protocol import build_module
 
 
 def batches(clouds: torch.Tensor, size: int) -> list[dict[str, torch.Tensor]]:
-    return [{"clouds": clouds[s:s + size], "index": torch.arange(s, min(s + size, len(clouds)))}
-            for s in range(0, len(clouds), size)]
+    return [
+        {"clouds": clouds[s : s + size], "index": torch.arange(s, min(s + size, len(clouds)))}
+        for s in range(0, len(clouds), size)
+    ]
 
 
 def main(argv=None) -> None:

@@ -79,8 +79,10 @@ def main(argv=None) -> int:
     db = rng.standard_normal((args.database, args.dim), dtype=np.float32)
     qt, dbt = torch.from_numpy(q), torch.from_numpy(db)
 
-    print(f"queries={args.queries} database={args.database} dim={args.dim} k={args.k} "
-          f"repeats={args.repeats} threads={args.threads} torch={torch.__version__} faiss={faiss.__version__}")
+    print(
+        f"queries={args.queries} database={args.database} dim={args.dim} k={args.k} "
+        f"repeats={args.repeats} threads={args.threads} torch={torch.__version__} faiss={faiss.__version__}"
+    )
 
     med, outs = _time_interleaved(
         {
@@ -100,8 +102,10 @@ def main(argv=None) -> int:
     print(f"  of which raw cdist+topk, no tie handling:   {t_raw * 1e3:9.1f} ms (median)")
     print(f"faiss IndexFlatL2:                             {t_faiss * 1e3:9.1f} ms (median)")
     print(f"ratio faiss/torch = {t_faiss / t_torch:.2f}  (<1: faiss faster)")
-    print(f"neighbour sets: {identical} identical, {ties} differ only by (near-)ties, {wrong} mismatched; "
-          f"max |distance diff| = {max_dd:.2e}")
+    print(
+        f"neighbour sets: {identical} identical, {ties} differ only by (near-)ties, {wrong} mismatched; "
+        f"max |distance diff| = {max_dd:.2e}"
+    )
     return 1 if wrong else 0
 
 

@@ -77,10 +77,20 @@ def main() -> int:
         print(f"wrote {args.scans} scans of {args.points} points in {time.perf_counter() - t:.1f} s")
         rates, clouds = {}, {}
         for w in args.workers:
-            dom = {"name": "dcc_bench", "thresholds": {"train_positive": 10, "train_negative": 20, "test": 10},
-                   "preprocess": {"ground_range": 80, "max_range": 25},
-                   "source": {"kind": "mulran", "root": str(tmp), "environment": "DCC", "train_sequences": ["01"],
-                              "test_sequences": ["01"], "exclusion_s": 0.0, "workers": w}}
+            dom = {
+                "name": "dcc_bench",
+                "thresholds": {"train_positive": 10, "train_negative": 20, "test": 10},
+                "preprocess": {"ground_range": 80, "max_range": 25},
+                "source": {
+                    "kind": "mulran",
+                    "root": str(tmp),
+                    "environment": "DCC",
+                    "train_sequences": ["01"],
+                    "test_sequences": ["01"],
+                    "exclusion_s": 0.0,
+                    "workers": w,
+                },
+            }
             t = time.perf_counter()
             try:
                 store = prepare_domain(dom, {"root": str(tmp / f"stores-{w}"), "preprocess": {"num_points": 4096}})

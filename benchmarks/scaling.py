@@ -29,8 +29,9 @@ def demo_model_kwargs() -> dict:
 
     import yaml
 
-    cfg = yaml.safe_load((Path(__file__).resolve().parent.parent / "conf" / "backbone" / "pointnetvlad_small.yaml")
-                         .read_text())["model"]
+    cfg = yaml.safe_load(
+        (Path(__file__).resolve().parent.parent / "conf" / "backbone" / "pointnetvlad_small.yaml").read_text()
+    )["model"]
     return {k: v for k, v in cfg.items() if k != "_target_"}
 
 
@@ -52,8 +53,12 @@ def one(batch: int, points: int, model: str, threads: int, reps: int) -> dict:
         opt.step()
         if i:  # the first step warms up allocators
             times.append(time.perf_counter() - t)
-    return {"batch": batch, "points": points, "step_s": sorted(times)[len(times) // 2],
-            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    return {
+        "batch": batch,
+        "points": points,
+        "step_s": sorted(times)[len(times) // 2],
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
 
 
 def main(argv=None) -> None:
@@ -68,17 +73,34 @@ def main(argv=None) -> None:
         return
     rows = []
     for batch, points in CONFIGS:
-        out = subprocess.run([sys.executable, __file__, "--one", str(batch), str(points), "--model", args.model,
-                              "--threads", str(args.threads), "--reps", str(args.reps)],
-                             check=True, capture_output=True, text=True).stdout
+        out = subprocess.run(
+            [
+                sys.executable,
+                __file__,
+                "--one",
+                str(batch),
+                str(points),
+                "--model",
+                args.model,
+                "--threads",
+                str(args.threads),
+                "--reps",
+                str(args.reps),
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
         rows.append(json.loads(out.strip().splitlines()[-1]))
     base = rows[0]
     print(f"PointNetVLAD ({args.model}), fine-tuning step, {args.threads} thread(s), median of {args.reps}")
     print("| batch | points | step (s) | clouds/s | time / (16 x 1024) | peak RSS (MB) | RSS / (16 x 1024) |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['batch']} | {r['points']} | {r['step_s']:.3f} | {r['batch'] / r['step_s']:.1f} "
-              f"| {r['step_s'] / base['step_s']:.1f} | {r['peak_mb']:.0f} | {r['peak_mb'] / base['peak_mb']:.1f} |")
+        print(
+            f"| {r['batch']} | {r['points']} | {r['step_s']:.3f} | {r['batch'] / r['step_s']:.1f} "
+            f"| {r['step_s'] / base['step_s']:.1f} | {r['peak_mb']:.0f} | {r['peak_mb'] / base['peak_mb']:.1f} |"
+        )
 
 
 if __name__ == "__main__":

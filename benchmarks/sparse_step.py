@@ -45,8 +45,10 @@ def main() -> None:
 
     step()  # warm-up
     times = [step() for _ in range(args.steps)]
-    print(f"{args.backbone} step, {args.batch} x {args.points} points, {args.threads} thread(s): "
-          f"median {statistics.median(times):.3f} s")
+    print(
+        f"{args.backbone} step, {args.batch} x {args.points} points, {args.threads} thread(s): "
+        f"median {statistics.median(times):.3f} s"
+    )
 
 
 if __name__ == "__main__":

@@ -89,19 +89,33 @@ def main(argv=None) -> None:
         m = OmegaConf.to_container(cfg.method, resolve=True)
         key = (m["replay"], m.get("pr_on") or "current")
         if key not in plain_cache:
-            plain = {"name": f"plain_{key[0]}", "replay": key[0], "pr_on": key[1], "sampling": "random",
-                     "memory": m.get("memory") or None, "distill": None, "loss_head": None,
-                     "rehearsal": {"enabled": False}, "fusion": {"enabled": False}}
+            plain = {
+                "name": f"plain_{key[0]}",
+                "replay": key[0],
+                "pr_on": key[1],
+                "sampling": "random",
+                "memory": m.get("memory") or None,
+                "distill": None,
+                "loss_head": None,
+                "rehearsal": {"enabled": False},
+                "fusion": {"enabled": False},
+            }
             plain_cache[key] = t_ft if key[0] == "none" else timed(cfg, plain)
         rows.append((name, timed(cfg), key, plain_cache[key]))
 
-    print(f"backbone={base.backbone.name} points={stores[0].num_points} batch={args.batch} current "
-          f"(+{args.batch} memory where the replay mode draws a memory batch), {args.steps - 2} timed steps")
-    print("| method | replay | step (ms) | plain replay, same mode (ms) | method / plain replay | method / fine-tuning |")
+    print(
+        f"backbone={base.backbone.name} points={stores[0].num_points} batch={args.batch} current "
+        f"(+{args.batch} memory where the replay mode draws a memory batch), {args.steps - 2} timed steps"
+    )
+    print(
+        "| method | replay | step (ms) | plain replay, same mode (ms) | method / plain replay | method / fine-tuning |"
+    )
     print("|---|---|---:|---:|---:|---:|")
     for name, t, (replay, pr_on), t_plain in rows:
-        print(f"| {name} | {replay}{' (pr_on=all)' if pr_on == 'all' else ''} | {t * 1e3:.0f} | {t_plain * 1e3:.0f} "
-              f"| {t / t_plain:.2f} | {t / t_ft:.2f} |")
+        print(
+            f"| {name} | {replay}{' (pr_on=all)' if pr_on == 'all' else ''} | {t * 1e3:.0f} | {t_plain * 1e3:.0f} "
+            f"| {t / t_plain:.2f} | {t / t_ft:.2f} |"
+        )
     print(f"fine-tuning on the current batch alone: {t_ft * 1e3:.0f} ms")
     for name, t, _, t_plain in rows:
         if name == "kdf_plus":

@@ -24,8 +24,16 @@ TARGET = 0.15
 
 def run_one(backbone: str, method: str, split: str, out: Path, extra: list[str]) -> dict:
     exe = Path(sys.executable).with_name("kdfplus-train")
-    cmd = [str(exe), "experiment=results", f"backbone={backbone}", f"method={method}", f"eval.split={split}",
-           f"output.root={out}", "logger=none", *extra]
+    cmd = [
+        str(exe),
+        "experiment=results",
+        f"backbone={backbone}",
+        f"method={method}",
+        f"eval.split={split}",
+        f"output.root={out}",
+        "logger=none",
+        *extra,
+    ]
     subprocess.run(cmd, check=True, env={**os.environ, "WANDB_MODE": "disabled"}, stdout=subprocess.DEVNULL)
     (path,) = out.glob("*/results.json")
     return json.loads(path.read_text())
@@ -47,10 +55,12 @@ def main() -> None:
         same = test["recall_at_1"] == both["recall_at_1"]
         extra = both["eval_time_s"] - test["eval_time_s"]
         share = extra / test["wall_time_s"]
-        print(f"{args.method} / {b}: run {test['wall_time_s']:.1f} s with the test sets, {both['wall_time_s']:.1f} s "
-              f"with both; evaluation {test['eval_time_s']:.1f} s -> {both['eval_time_s']:.1f} s: the validation "
-              f"split adds {extra:.1f} s = {share:.1%} of a run ({'within' if share <= TARGET else 'ABOVE'} the "
-              f"{TARGET:.0%} target); test recalls identical: {same}")
+        print(
+            f"{args.method} / {b}: run {test['wall_time_s']:.1f} s with the test sets, {both['wall_time_s']:.1f} s "
+            f"with both; evaluation {test['eval_time_s']:.1f} s -> {both['eval_time_s']:.1f} s: the validation "
+            f"split adds {extra:.1f} s = {share:.1%} of a run ({'within' if share <= TARGET else 'ABOVE'} the "
+            f"{TARGET:.0%} target); test recalls identical: {same}"
+        )
 
 
 if __name__ == "__main__":

@@ -23,7 +23,9 @@ class BatchExpansion(L.Callback):
         if start < 2:
             raise ConfigError(f"batch.start={start}: a pair batch needs at least 2 clouds (paper: 16).")
         if limit < start:
-            raise ConfigError(f"batch.limit={limit} is below batch.start={start}: the cap must be >= the start (paper: 16 → 256).")
+            raise ConfigError(
+                f"batch.limit={limit} is below batch.start={start}: the cap must be >= the start (paper: 16 → 256)."
+            )
         if rate < 1:
             raise ConfigError(f"batch.rate={rate} must be >= 1 (paper: 1.4); use 1 for a fixed batch size.")
         if not 0 <= threshold <= 1:
@@ -55,7 +57,9 @@ class BatchExpansion(L.Callback):
             self.sampler.batch_size = min(int(self.sampler.batch_size * self.rate), self.limit)
         self.history.append(int(self.sampler.batch_size))
         if hasattr(pl_module, "log_protocol") and pl_module.protocol_loggers and not trainer.fast_dev_run:
-            pl_module.log_protocol({"epoch/active_fraction": ratio, "epoch/next_batch_size": float(self.sampler.batch_size)})
+            pl_module.log_protocol(
+                {"epoch/active_fraction": ratio, "epoch/next_batch_size": float(self.sampler.batch_size)}
+            )
 
     def state_dict(self) -> dict[str, Any]:
         return {"triplets": self.triplets, "nonzero": self.nonzero, "history": list(self.history)}
@@ -133,8 +137,11 @@ class CheckpointOnSigterm(L.Callback):
         if progress.is_last_batch or is_epochs_last_batch(trainer, progress.current.ready - 1):
             # Stopped after an epoch's last batch: the epoch-end last.ckpt, or the one before it and a
             # redo, is the consistent state.
-            print("[kdfplus] SIGTERM at an epoch's end: no new checkpoint; the rerun resumes from the last one",
-                  file=sys.stderr, flush=True)
+            print(
+                "[kdfplus] SIGTERM at an epoch's end: no new checkpoint; the rerun resumes from the last one",
+                file=sys.stderr,
+                flush=True,
+            )
             return
         trainer.save_checkpoint(Path(trainer.default_root_dir) / "hpc_ckpt_sigterm.ckpt")
         print("[kdfplus] SIGTERM: checkpoint hpc_ckpt_sigterm.ckpt written", file=sys.stderr, flush=True)

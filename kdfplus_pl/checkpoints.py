@@ -103,8 +103,9 @@ def resume_checkpoint(ckpt_dir: Path) -> Path | None:
         why = check_checkpoint(p)
         if why is None:
             if rejected:
-                damaged = "; ".join(f"checkpoint {r} is damaged: {w}; it was moved to {r.name}.corrupt"
-                                    for r, w in rejected)
+                damaged = "; ".join(
+                    f"checkpoint {r} is damaged: {w}; it was moved to {r.name}.corrupt" for r, w in rejected
+                )
                 msg = f"{damaged}; the run resumes from {p} instead"
                 log.warning(msg)
                 print(f"[kdfplus] warning: {msg}", flush=True)
@@ -112,8 +113,10 @@ def resume_checkpoint(ckpt_dir: Path) -> Path | None:
         rejected.append((p, why))
         os.replace(p, p.with_name(p.name + ".corrupt"))
     if rejected:
-        msg = (f"no usable checkpoint in {ckpt_dir} ({'; '.join(f'{p.name}: {w}' for p, w in rejected)}); "
-               "this domain restarts from its beginning")
+        msg = (
+            f"no usable checkpoint in {ckpt_dir} ({'; '.join(f'{p.name}: {w}' for p, w in rejected)}); "
+            "this domain restarts from its beginning"
+        )
         log.warning(msg)
         print(f"[kdfplus] warning: {msg}", flush=True)
     return None

@@ -53,8 +53,11 @@ def _guarded(fn):
             sys.exit(2)
         except SIGTERMException:
             # CheckpointOnSigterm has said which checkpoint holds the state; exit like a terminated process.
-            print("\nkdfplus: terminated (SIGTERM); rerun the same command to resume from the last checkpoint.",
-                  file=sys.stderr, flush=True)
+            print(
+                "\nkdfplus: terminated (SIGTERM); rerun the same command to resume from the last checkpoint.",
+                file=sys.stderr,
+                flush=True,
+            )
             sys.exit(143)
 
     return wrapper
@@ -80,10 +83,12 @@ def _prepare(cfg: DictConfig):
     for d in domains:
         store = prepare_domain(d, cfg.data)
         c = store.manifest["counts"]
-        print(f"{store.name}: {store.root}  train={c['train']} val={c['val']} test={c['eval_queries']} "
-              f"(evaluation clouds {c['eval']}, {store.evaluation['kind']} over {store.evaluation['groups']}; "
-              f"validation: {c['val']} clouds held out of {c['training_region']}, ring {c['val_ring']}; "
-              f"runs {c['runs']}, clouds {c['clouds']})")
+        print(
+            f"{store.name}: {store.root}  train={c['train']} val={c['val']} test={c['eval_queries']} "
+            f"(evaluation clouds {c['eval']}, {store.evaluation['kind']} over {store.evaluation['groups']}; "
+            f"validation: {c['val']} clouds held out of {c['training_region']}, ring {c['val_ring']}; "
+            f"runs {c['runs']}, clouds {c['clouds']})"
+        )
 
 
 @_guarded

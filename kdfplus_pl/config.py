@@ -17,7 +17,9 @@ def domain_configs(cfg: DictConfig) -> list[dict[str, Any]]:
     """The protocol's domains in order, as plain dicts (each carries its own name)."""
     domains = cfg.protocol.get("domains")
     if not domains:
-        raise ConfigError("protocol.domains is empty: a protocol needs at least one domain (e.g. protocol=synthetic_4step).")
+        raise ConfigError(
+            "protocol.domains is empty: a protocol needs at least one domain (e.g. protocol=synthetic_4step)."
+        )
     out = []
     for key, spec in domains.items():
         spec = OmegaConf.to_container(spec, resolve=True)
@@ -45,50 +47,86 @@ def protocol_steps(cfg: DictConfig) -> int:
 
 def validate_config(cfg: DictConfig) -> None:
     T = len(domain_configs(cfg))
-    _check(cfg.loss.margin >= 0, f"loss.margin={cfg.loss.margin} is negative; the triplet margin must be >= 0 (paper: 0.2).")
+    _check(
+        cfg.loss.margin >= 0,
+        f"loss.margin={cfg.loss.margin} is negative; the triplet margin must be >= 0 (paper: 0.2).",
+    )
     _check(cfg.optim.lr > 0, f"optim.lr={cfg.optim.lr} must be > 0 (paper: 1e-4).")
     _check(cfg.optim.weight_decay >= 0, f"optim.weight_decay={cfg.optim.weight_decay} must be >= 0 (paper: 1e-3).")
     _check(0 < cfg.optim.lr_gamma <= 1, f"optim.lr_gamma={cfg.optim.lr_gamma} must be in (0, 1] (paper: 0.1).")
     b = cfg.batch
     _check(b.start >= 2, f"batch.start={b.start}: a pair batch needs at least 2 clouds (paper: 16).")
-    _check(b.limit >= b.start, f"batch.limit={b.limit} is below batch.start={b.start}; the cap must be >= the start size (paper: 16 → 256).")
+    _check(
+        b.limit >= b.start,
+        f"batch.limit={b.limit} is below batch.start={b.start}; the cap must be >= the start size (paper: 16 → 256).",
+    )
     _check(b.rate >= 1, f"batch.rate={b.rate} must be >= 1 (paper: 1.4).")
     _check(0 <= b.threshold <= 1, f"batch.threshold={b.threshold} must be within [0, 1] (InCloud: 0.7).")
     stop = cfg.protocol.get("stop_after")
-    _check(stop is None or 1 <= stop <= T, f"protocol.stop_after={stop} must be between 1 and the number of domains ({T}), or null.")
+    _check(
+        stop is None or 1 <= stop <= T,
+        f"protocol.stop_after={stop} must be between 1 and the number of domains ({T}), or null.",
+    )
     mode = cfg.protocol.get("mode", "sequential")
-    _check(mode in ("sequential", "joint"), f"protocol.mode={mode!r} is unknown: use 'sequential' (the continual "
-           "protocol) or 'joint' (one model trained on every domain at once, the upper bound).")
+    _check(
+        mode in ("sequential", "joint"),
+        f"protocol.mode={mode!r} is unknown: use 'sequential' (the continual "
+        "protocol) or 'joint' (one model trained on every domain at once, the upper bound).",
+    )
     if mode == "joint":
-        _check(cfg.method.name == "finetune", f"protocol.mode=joint trains one model on all domains at once, so it "
-               f"takes no continual-learning method: use method=finetune (got method={cfg.method.name}).")
+        _check(
+            cfg.method.name == "finetune",
+            f"protocol.mode=joint trains one model on all domains at once, so it "
+            f"takes no continual-learning method: use method=finetune (got method={cfg.method.name}).",
+        )
         _check(stop is None, "protocol.stop_after does not apply to protocol.mode=joint (one training stage).")
     _check(cfg.eval.batch_size >= 1, f"eval.batch_size={cfg.eval.batch_size} must be >= 1.")
     split = cfg.eval.get("split", "both")
-    _check(split in ("val", "test", "both"), f"eval.split={split!r} is unknown: use 'both' (the default: the "
-           "validation split and the test sets), 'val' (what sweeps and in-run choices read) or 'test'.")
+    _check(
+        split in ("val", "test", "both"),
+        f"eval.split={split!r} is unknown: use 'both' (the default: the "
+        "validation split and the test sets), 'val' (what sweeps and in-run choices read) or 'test'.",
+    )
     every = cfg.get("log_every_n_steps")
-    _check(isinstance(every, int) and every >= 1, f"log_every_n_steps={every!r} must be an integer >= 1 (the "
-           "training steps between two logged rows; 10 by default).")
+    _check(
+        isinstance(every, int) and every >= 1,
+        f"log_every_n_steps={every!r} must be an integer >= 1 (the "
+        "training steps between two logged rows; 10 by default).",
+    )
     points = cfg.data.preprocess.num_points
-    _check(isinstance(points, int) and points >= 16, f"data.preprocess.num_points={points!r}: a backbone needs at "
-           "least 16 points a cloud (BatchNorm over points, NetVLAD clusters, voxels); the paper uses 4096.")
+    _check(
+        isinstance(points, int) and points >= 16,
+        f"data.preprocess.num_points={points!r}: a backbone needs at "
+        "least 16 points a cloud (BatchNorm over points, NetVLAD clusters, voxels); the paper uses 4096.",
+    )
     voxel = cfg.backbone.get("model", {}).get("voxel_size")
     if voxel is not None and points < 1024 and voxel < 0.05:
         # ~2 points per occupied voxel is the published occupancy (4096 points at 0.01); far below it
         # the 3^3 and 5^3 kernels see isolated voxels (docs/backbones.md, the voxel probe).
-        warnings.warn(f"backbone={cfg.backbone.name} with data.preprocess.num_points={points} at {voxel} voxels: so few "
-                      "points leave isolated voxels and the sparse convolutions see little structure (docs/backbones.md: "
-                      "MinkLoc3D reached 28.9 R@1 after the first step at 512 points and 0.01 voxels, 68.6 at 0.08). "
-                      "Use 4096 points, or the backbone=minkloc3d_small / casspr_small presets (0.08 voxels).", stacklevel=2)
+        warnings.warn(
+            f"backbone={cfg.backbone.name} with data.preprocess.num_points={points} at {voxel} voxels: so few "
+            "points leave isolated voxels and the sparse convolutions see little structure (docs/backbones.md: "
+            "MinkLoc3D reached 28.9 R@1 after the first step at 512 points and 0.01 voxels, 68.6 at 0.08). "
+            "Use 4096 points, or the backbone=minkloc3d_small / casspr_small presets (0.08 voxels).",
+            stacklevel=2,
+        )
     steps = cfg.checkpoint.get("every_n_train_steps")
-    _check(steps is None or (isinstance(steps, int) and steps >= 1),
-           f"checkpoint.every_n_train_steps={steps!r} must be null (one checkpoint per epoch) or an integer >= 1.")
+    _check(
+        steps is None or (isinstance(steps, int) and steps >= 1),
+        f"checkpoint.every_n_train_steps={steps!r} must be null (one checkpoint per epoch) or an integer >= 1.",
+    )
     names = [d["name"] for d in domain_configs(cfg)]
-    _check(len(set(names)) == len(names), f"protocol.domains has repeated names {names}; each domain needs its own name.")
+    _check(
+        len(set(names)) == len(names), f"protocol.domains has repeated names {names}; each domain needs its own name."
+    )
     # Names become folder names (stores, run folders): nothing that could point outside them.
-    for key, value in [*((f"protocol.domains.{n}.name", n) for n in names),
-                       ("method.name", cfg.method.name), ("backbone.name", cfg.backbone.name)]:
-        _check(isinstance(value, str) and SAFE_NAME.fullmatch(value) is not None,
-               f"{key}={value!r} is not a safe name: it names folders, so use letters, digits, '_', '-' and '.' "
-               "only, starting with a letter or digit (no '/' or '..').")
+    for key, value in [
+        *((f"protocol.domains.{n}.name", n) for n in names),
+        ("method.name", cfg.method.name),
+        ("backbone.name", cfg.backbone.name),
+    ]:
+        _check(
+            isinstance(value, str) and SAFE_NAME.fullmatch(value) is not None,
+            f"{key}={value!r} is not a safe name: it names folders, so use letters, digits, '_', '-' and '.' "
+            "only, starting with a letter or digit (no '/' or '..').",
+        )

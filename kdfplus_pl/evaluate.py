@@ -26,14 +26,18 @@ def evaluate_run(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     try:
         step = int(json.loads(progress.read_text())["completed"])
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise DataError(f"{progress} is unreadable ({exc}). Fix: rerun kdfplus-train with the run's overrides; "
-                        "it resumes from the protocol checkpoints present and rewrites it.") from exc
+        raise DataError(
+            f"{progress} is unreadable ({exc}). Fix: rerun kdfplus-train with the run's overrides; "
+            "it resumes from the protocol checkpoints present and rewrites it."
+        ) from exc
     path = run_dir / "protocol" / f"step_{step}.pt"
     try:
         state = load_checked(path)  # sha256 and a weights-only load
     except (ValueError, OSError) as exc:
-        raise DataError(f"protocol checkpoint {path} is damaged or missing ({exc}). Fix: rerun kdfplus-train with "
-                        f"the run's overrides; it sets the file aside and redoes step {step + 1}.") from exc
+        raise DataError(
+            f"protocol checkpoint {path} is damaged or missing ({exc}). Fix: rerun kdfplus-train with "
+            f"the run's overrides; it sets the file aside and redoes step {step + 1}."
+        ) from exc
     module = build_module(cfg)
     module.load_state_dict(state["module"])
     scores: dict[str, dict[str, Any]] = {}

@@ -40,8 +40,14 @@ def domain_recall(emb, store: DomainStore, split: str | EvalSet = "test") -> dic
         if spec["kind"] == "multi_session":
             r = multi_session_recall(emb[idx], ev["positions"][m], ev["runs"][m], ev["is_query"][m], thr)
         else:
-            r = single_session_recall(emb[idx], ev["positions"][m], ev["timestamps"][m], thr,
-                                      float(spec["exclusion_s"]), is_query=ev["is_query"][m])
+            r = single_session_recall(
+                emb[idx],
+                ev["positions"][m],
+                ev["timestamps"][m],
+                thr,
+                float(spec["exclusion_s"]),
+                is_query=ev["is_query"][m],
+            )
         per_group[name] = r
     return {
         "recall_at_1": float(np.mean([r["recall_at_1"] for r in per_group.values()])),
@@ -50,8 +56,9 @@ def domain_recall(emb, store: DomainStore, split: str | EvalSet = "test") -> dic
     }
 
 
-def evaluate_domain(module, store: DomainStore, batch_size: int, progress: bool,
-                    split: str | EvalSet = "test") -> dict[str, Any]:
+def evaluate_domain(
+    module, store: DomainStore, batch_size: int, progress: bool, split: str | EvalSet = "test"
+) -> dict[str, Any]:
     """Recall@1 / Recall@1% of one domain's test set, validation split or another :class:`EvalSet`
     under its own evaluation protocol (see :func:`domain_recall`)."""
     dm = DomainDataModule(store, 0, eval_batch_size=batch_size)
@@ -61,8 +68,9 @@ def evaluate_domain(module, store: DomainStore, batch_size: int, progress: bool,
     return domain_recall(emb, store, split)
 
 
-def evaluate_splits(module, store: DomainStore, batch_size: int, progress: bool,
-                    splits: Sequence[str]) -> dict[str, dict[str, Any]]:
+def evaluate_splits(
+    module, store: DomainStore, batch_size: int, progress: bool, splits: Sequence[str]
+) -> dict[str, dict[str, Any]]:
     """Several splits of one domain (``"test"``, ``"val"``) from one embedding pass over their union:
     a cloud in both (every training-region cloud is in the embedded benchmark's test database) is
     embedded once."""
@@ -73,8 +81,10 @@ def evaluate_splits(module, store: DomainStore, batch_size: int, progress: bool,
     every = EvalSet("union", union, np.ones(len(union), bool), np.zeros(len(union), np.int32), store.evaluation)
     loader = DomainDataModule(store, 0, eval_batch_size=batch_size).eval_dataloader(every)
     emb = module.embed(loader, progress=progress, desc=f"evaluating {store.name} ({' + '.join(splits)})")
-    return {name: domain_recall(emb[torch.as_tensor(np.searchsorted(union, es.idx))], store, es)
-            for name, es in zip(splits, sets)}
+    return {
+        name: domain_recall(emb[torch.as_tensor(np.searchsorted(union, es.idx))], store, es)
+        for name, es in zip(splits, sets)
+    }
 
 
 @dataclass(frozen=True)

@@ -52,7 +52,10 @@ def fault_point(name: str) -> None:
         import traceback
 
         where = traceback.extract_stack(limit=3)[0]
-        print(f"fault point {name} {_counts[name]} ({where.filename.rsplit('/', 1)[-1]}:{where.lineno})",
-              file=sys.stderr, flush=True)
+        print(
+            f"fault point {name} {_counts[name]} ({where.filename.rsplit('/', 1)[-1]}:{where.lineno})",
+            file=sys.stderr,
+            flush=True,
+        )
     if spec is not None and spec[0] == name and _counts[name] == spec[1]:
         os.kill(os.getpid(), spec[2])

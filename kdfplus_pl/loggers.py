@@ -25,8 +25,9 @@ def _number(row: dict, key: str) -> int | None:
 
 
 class _AppendingWriter(ExperimentWriter):
-    def __init__(self, log_dir: str, keep_until_step: int | None, resumed_domain: int | None = None,
-                 resumed_before_step: int = 0):
+    def __init__(
+        self, log_dir: str, keep_until_step: int | None, resumed_domain: int | None = None, resumed_before_step: int = 0
+    ):
         self._keep_until_step = keep_until_step
         self._resumed_domain, self._resumed_before_step = resumed_domain, resumed_before_step
         super().__init__(log_dir=log_dir)
@@ -60,8 +61,14 @@ class _AppendingWriter(ExperimentWriter):
 class ResumableCSVLogger(CSVLogger):
     """A CSVLogger whose file continues across protocol resumes (see the module docstring)."""
 
-    def __init__(self, *args, keep_until_step: int | None = None, resumed_domain: int | None = None,
-                 resumed_before_step: int = 0, **kwargs):
+    def __init__(
+        self,
+        *args,
+        keep_until_step: int | None = None,
+        resumed_domain: int | None = None,
+        resumed_before_step: int = 0,
+        **kwargs,
+    ):
         super().__init__(*args, **kwargs)
         self._resume_point = (keep_until_step, resumed_domain, resumed_before_step)
 
@@ -85,8 +92,15 @@ def _wandb_key_available() -> bool:
         return False
 
 
-def make_wandb_logger(save_dir: str, project: str = "kdfplus-pl", group: str | None = None, name: str | None = None,
-                      tags: list[str] | None = None, entity: str | None = None, offline: bool | None = None):
+def make_wandb_logger(
+    save_dir: str,
+    project: str = "kdfplus-pl",
+    group: str | None = None,
+    name: str | None = None,
+    tags: list[str] | None = None,
+    entity: str | None = None,
+    offline: bool | None = None,
+):
     """A WandbLogger that never hangs or fails a run, and continues its own run after a requeue.
 
     ``WANDB_MODE=disabled``: no wandb logger (None; the CSV log stays on). Offline whenever
@@ -118,8 +132,15 @@ def make_wandb_logger(save_dir: str, project: str = "kdfplus-pl", group: str | N
         from lightning.pytorch.loggers import WandbLogger
 
         return WandbLogger(
-            save_dir=save_dir, project=project, group=group, name=name or os.path.basename(os.path.normpath(save_dir)),
-            tags=list(tags or []), entity=entity, offline=offline, id=run_id, resume="allow",
+            save_dir=save_dir,
+            project=project,
+            group=group,
+            name=name or os.path.basename(os.path.normpath(save_dir)),
+            tags=list(tags or []),
+            entity=entity,
+            offline=offline,
+            id=run_id,
+            resume="allow",
             # A bounded start: a cluster node without network must not wait forever.
             settings=wandb.Settings(init_timeout=60, silent=True),
         )
@@ -132,9 +153,12 @@ def make_wandb_logger(save_dir: str, project: str = "kdfplus-pl", group: str | N
     except Exception as exc:  # wandb's CommError / UsageError, a timeout, a refused key
         if wandb.run is not None:
             wandb.finish(exit_code=1)
-        print(f"[kdfplus] warning: wandb could not start online ({type(exc).__name__}: {str(exc)[:200]}); "
-              "logging offline instead. Upload later with slurm/wandb_sync.sh; set WANDB_MODE=offline to "
-              "skip the attempt.", flush=True)
+        print(
+            f"[kdfplus] warning: wandb could not start online ({type(exc).__name__}: {str(exc)[:200]}); "
+            "logging offline instead. Upload later with slurm/wandb_sync.sh; set WANDB_MODE=offline to "
+            "skip the attempt.",
+            flush=True,
+        )
         return logger(True)
     return online
 
@@ -157,7 +181,10 @@ def log_recall_matrix(loggers, domains, R, heatmap_png=None, summary: dict | Non
     for lg in loggers:
         if not _is_wandb(lg):
             continue
-        rows = [[f"after step {l + 1}: {domains[l]}", *[None if v is None else float(v) for v in row]] for l, row in enumerate(R)]
+        rows = [
+            [f"after step {l + 1}: {domains[l]}", *[None if v is None else float(v) for v in row]]
+            for l, row in enumerate(R)
+        ]
         lg.log_table(key=f"{prefix}recall_matrix", columns=["step", *domains], data=rows)
         if heatmap_png is not None:
             lg.log_image(key=f"{prefix}recall_matrix_heatmap", images=[str(heatmap_png)])

@@ -63,9 +63,7 @@ def _as_float_matrix(x: Any, name: str) -> torch.Tensor:
 
 def _check_pair(query: torch.Tensor, database: torch.Tensor) -> None:
     if query.shape[1] != database.shape[1]:
-        raise ValueError(
-            f"query and database dimensions differ: {query.shape[1]} vs {database.shape[1]}"
-        )
+        raise ValueError(f"query and database dimensions differ: {query.shape[1]} vs {database.shape[1]}")
     if database.shape[0] == 0:
         raise ValueError("database is empty")
 
@@ -108,9 +106,7 @@ def _canonical_topk(dist: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Ten
     return vals, idx
 
 
-def nearest_neighbours(
-    query: Any, database: Any, k: int, chunk_size: int = 4096
-) -> tuple[torch.Tensor, torch.Tensor]:
+def nearest_neighbours(query: Any, database: Any, k: int, chunk_size: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact Euclidean k-nearest neighbours of each query row in ``database``.
 
     Args:
@@ -149,9 +145,7 @@ def nearest_neighbours(
     return out_d, out_i
 
 
-def nearest_neighbours_faiss(
-    query: Any, database: Any, k: int
-) -> tuple[torch.Tensor, torch.Tensor]:
+def nearest_neighbours_faiss(query: Any, database: Any, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Same contract as :func:`nearest_neighbours`, via ``faiss.IndexFlatL2`` (CPU).
 
     Distances are converted from faiss' squared L2 to Euclidean. Tie order is
@@ -274,9 +268,7 @@ def multi_session_recall(
         dtype=np.float64,
     )
     runs = np.asarray(run_ids.cpu().numpy() if isinstance(run_ids, torch.Tensor) else run_ids)
-    isq = np.asarray(
-        is_query.cpu().numpy() if isinstance(is_query, torch.Tensor) else is_query, dtype=bool
-    )
+    isq = np.asarray(is_query.cpu().numpy() if isinstance(is_query, torch.Tensor) else is_query, dtype=bool)
     n = emb.shape[0]
     if pos.ndim == 1:
         pos = pos[:, None]
@@ -290,9 +282,7 @@ def multi_session_recall(
     runs, isq = runs.reshape(-1), isq.reshape(-1)
     unique_runs = np.unique(runs)
     if unique_runs.size < 2:
-        raise ValueError(
-            f"multi_session_recall needs scans from at least 2 runs, got {unique_runs.size}"
-        )
+        raise ValueError(f"multi_session_recall needs scans from at least 2 runs, got {unique_runs.size}")
 
     r1, r1pct, num_queries = [], [], 0
     for db_run in unique_runs:
@@ -311,9 +301,7 @@ def multi_session_recall(
             if not keep:
                 continue
             _, nn = nearest_neighbours(emb[q_idx[keep]], emb[db_idx], k1pct)
-            hit1, hitpct = _hit_counts(
-                nn.cpu().numpy(), [matches[m] for m in keep], [1, k1pct]
-            )
+            hit1, hitpct = _hit_counts(nn.cpu().numpy(), [matches[m] for m in keep], [1, k1pct])
             r1.append(100.0 * hit1 / len(keep))
             r1pct.append(100.0 * hitpct / len(keep))
             num_queries += len(keep)
@@ -355,16 +343,19 @@ def single_session_recall(
     first ``exclusion_s`` seconds that may query).
     """
     emb = _as_float_matrix(embeddings, "embeddings")
-    pos = np.asarray(positions.detach().cpu().numpy() if isinstance(positions, torch.Tensor) else positions,
-                     dtype=np.float64)
-    ts = np.asarray(timestamps.cpu().numpy() if isinstance(timestamps, torch.Tensor) else timestamps,
-                    dtype=np.float64).reshape(-1)
+    pos = np.asarray(
+        positions.detach().cpu().numpy() if isinstance(positions, torch.Tensor) else positions, dtype=np.float64
+    )
+    ts = np.asarray(
+        timestamps.cpu().numpy() if isinstance(timestamps, torch.Tensor) else timestamps, dtype=np.float64
+    ).reshape(-1)
     n = emb.shape[0]
     if pos.ndim == 1:
         pos = pos[:, None]
     if pos.shape[0] != n or ts.shape[0] != n:
-        raise ValueError(f"embeddings ({n}), positions ({pos.shape[0]}) and timestamps ({ts.shape[0]}) "
-                         "must have the same length")
+        raise ValueError(
+            f"embeddings ({n}), positions ({pos.shape[0]}) and timestamps ({ts.shape[0]}) must have the same length"
+        )
     if not threshold >= 0 or not exclusion_s >= 0:
         raise ValueError(f"threshold ({threshold!r}) and exclusion_s ({exclusion_s!r}) must be >= 0")
     queries = np.ones(n, bool) if is_query is None else np.asarray(is_query, bool).reshape(-1)
@@ -379,7 +370,7 @@ def single_session_recall(
     pos_t = torch.from_numpy(pos)
     with torch.no_grad():
         for start in range(0, cand.size, chunk_size):
-            q = cand[start:start + chunk_size]
+            q = cand[start : start + chunk_size]
             width = int(size[q].max())
             live = torch.arange(width)[None, :] < torch.from_numpy(size[q])[:, None]  # (c, width) prefix mask
             geo = torch.cdist(pos_t[q], pos_t[:width])  # float64: UTM-sized coordinates keep their metres
@@ -555,8 +546,7 @@ class EmbeddingCollector(Metric):
         indices = torch.as_tensor(indices, device=embeddings.device).detach().reshape(-1).long()
         if embeddings.ndim != 2 or embeddings.shape[0] != indices.shape[0]:
             raise ValueError(
-                f"expected embeddings (B, D) and indices (B,), got {tuple(embeddings.shape)} "
-                f"and {tuple(indices.shape)}"
+                f"expected embeddings (B, D) and indices (B,), got {tuple(embeddings.shape)} and {tuple(indices.shape)}"
             )
         self.embeddings.append(embeddings)
         self.indices.append(indices)

@@ -38,8 +38,10 @@ def batch_statistics(model: nn.Module):
     """Inside: ``model``'s BatchNorm layers normalise with the batch's own statistics, as in training, and
     leave their running statistics (and counters) as they were; everything else stays in its mode."""
     norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-    saved = [(m.training, m.momentum, m.num_batches_tracked.clone() if m.num_batches_tracked is not None else None)
-             for m in norms]
+    saved = [
+        (m.training, m.momentum, m.num_batches_tracked.clone() if m.num_batches_tracked is not None else None)
+        for m in norms
+    ]
     for m in norms:
         m.train()
         m.momentum = 0.0  # running = (1 - 0) * running + 0 * batch: unchanged
@@ -184,8 +186,9 @@ class ContinualLPRModule(L.LightningModule):
             out = self.backbone(clouds, gem_rows=gem_rows)
         pos_mask, neg_mask = geometric_masks(batch)
         pr = self.criterion(out["embedding"][cur_idx], pos_mask[cur_idx][:, cur_idx], neg_mask[cur_idx][:, cur_idx])
-        out.update(triplet=pr, current_index=cur_idx, memory_index=mem_idx, pos_mask=pos_mask, neg_mask=neg_mask,
-                   clouds=clouds)
+        out.update(
+            triplet=pr, current_index=cur_idx, memory_index=mem_idx, pos_mask=pos_mask, neg_mask=neg_mask, clouds=clouds
+        )
         terms: dict[str, torch.Tensor] = {"pr": pr.loss}
         if self.loss_head is not None:
             pred = self.loss_head(out["gem"].detach() if self.head_detach_input else out["gem"])
@@ -228,6 +231,7 @@ class ContinualLPRModule(L.LightningModule):
         sub-batches the student's does (the memory clouds alone under ``memory_forward=separate``, the whole
         batch otherwise) with their own statistics, leaving its running statistics untouched, so a teacher
         identical to the student gives the student's embeddings: zero distillation loss and gradient."""
+
         def embed(rows=None):
             return self.teacher(clouds if rows is None else clouds[rows], gem_rows=False)["embedding"]
 
@@ -242,7 +246,8 @@ class ContinualLPRModule(L.LightningModule):
                 if self.method.teacher_on_current:
                     full = out["teacher_memory"].new_empty((len(clouds), out["teacher_memory"].shape[1]))
                     out["teacher_all"] = full.index_put((cur_idx,), embed(cur_idx)).index_put(
-                        (mem_idx,), out["teacher_memory"])
+                        (mem_idx,), out["teacher_memory"]
+                    )
             elif self.method.teacher_on_current or batch_norm:
                 out["teacher_all"] = embed()
                 out["teacher_memory"] = out["teacher_all"][mem_idx]
@@ -281,14 +286,19 @@ class ContinualLPRModule(L.LightningModule):
         self.nonfinite_streak += 1
         culprits = [k for k, v in terms.items() if not bool(torch.isfinite(v.detach()).all())] or ["total"]
         self.nonfinite_terms.update(culprits)
-        logging.getLogger(__name__).warning("step %d: non-finite loss (%s); step skipped (%d so far)",
-                                            int(self.global_step), ", ".join(culprits), self.nonfinite_steps)
+        logging.getLogger(__name__).warning(
+            "step %d: non-finite loss (%s); step skipped (%d so far)",
+            int(self.global_step),
+            ", ".join(culprits),
+            self.nonfinite_steps,
+        )
         if self.nonfinite_streak >= self.max_nonfinite_steps:
             raise TrainingDiverged(
                 f"the loss was NaN or infinite for {self.nonfinite_streak} steps in a row (domain {self.domain_id}, "
                 f"step {int(self.global_step)}); non-finite term(s): {', '.join(sorted(self.nonfinite_terms))}. "
                 "Fix: lower optim.lr or the weight of that term (method.*), check the data for degenerate clouds; "
-                "loss.max_nonfinite_steps sets how many skipped steps in a row are tolerated.")
+                "loss.max_nonfinite_steps sets how many skipped steps in a row are tolerated."
+            )
         return True
 
     @torch.no_grad()

@@ -81,9 +81,19 @@ log = logging.getLogger("kdfplus_pl")
 
 # Keys that do not change a run's numbers; they are left out of the run-directory hash
 # so that, e.g., a rerun without `protocol.stop_after` resumes the same run.
-NON_RESULT_KEYS = ("output", "logger", "sweep", "protocol.stop_after", "data.num_workers", "data.root",
-                   "trainer.enable_progress_bar", "eval.batch_size", "log_every_n_steps", "checkpoint",
-                   "loss.max_nonfinite_steps")
+NON_RESULT_KEYS = (
+    "output",
+    "logger",
+    "sweep",
+    "protocol.stop_after",
+    "data.num_workers",
+    "data.root",
+    "trainer.enable_progress_bar",
+    "eval.batch_size",
+    "log_every_n_steps",
+    "checkpoint",
+    "loss.max_nonfinite_steps",
+)
 
 
 def _drop(d: dict, dotted: str) -> None:
@@ -133,8 +143,10 @@ def instantiate_backbone(cfg: DictConfig) -> torch.nn.Module:
     try:
         return instantiate(cfg.backbone.model)
     except InstantiationException as e:
-        raise ConfigError(f"backbone.model (backbone={cfg.backbone.name}): {e.__cause__ or e}. Check the keys "
-                          f"against conf/backbone/{cfg.backbone.name}.yaml.") from e
+        raise ConfigError(
+            f"backbone.model (backbone={cfg.backbone.name}): {e.__cause__ or e}. Check the keys "
+            f"against conf/backbone/{cfg.backbone.name}.yaml."
+        ) from e
 
 
 def check_buildable(cfg: DictConfig) -> None:
@@ -162,18 +174,22 @@ def check_environment(cfg: DictConfig) -> None:
             raise ConfigError(
                 f"trainer.accelerator={accel}, but this torch ({torch.__version__}) sees no CUDA GPU. Fix: run on a "
                 "GPU node with your cluster's CUDA build of torch 2.11-2.14 (docs/cluster.md, step 1; `make setup` "
-                "installs the CPU build), or use trainer=default.")
+                "installs the CPU build), or use trainer=default."
+            )
         devices = cfg.trainer.get("devices", 1)
         if isinstance(devices, int) and devices > torch.cuda.device_count():
-            raise ConfigError(f"trainer.devices={devices}, but only {torch.cuda.device_count()} CUDA GPU(s) are "
-                              "visible. Fix: lower trainer.devices or ask the scheduler for more GPUs.")
+            raise ConfigError(
+                f"trainer.devices={devices}, but only {torch.cuda.device_count()} CUDA GPU(s) are "
+                "visible. Fix: lower trainer.devices or ask the scheduler for more GPUs."
+            )
     for name, spec in (cfg.get("logger") or {}).items():
         if spec is not None and "wandb" in str(spec.get("_target_", "")).lower():
             try:
                 import wandb  # noqa: F401
             except ImportError as exc:
-                raise ConfigError(f"logger={name} needs wandb ({exc}). Fix: pip install -e \".[wandb]\", or "
-                                  "use logger=csv.") from exc
+                raise ConfigError(
+                    f'logger={name} needs wandb ({exc}). Fix: pip install -e ".[wandb]", or use logger=csv.'
+                ) from exc
 
 
 def build_module(cfg: DictConfig) -> ContinualLPRModule:
@@ -226,8 +242,11 @@ def _restore_point(run_dir: Path) -> tuple[int, dict[str, Any] | None]:
     except (OSError, ValueError, KeyError, TypeError):
         found = [int(p.stem.split("_")[1]) for p in (run_dir / "protocol").glob("step_*.pt")]
         completed = max(found, default=-1)
-        print(f"[kdfplus] warning: {run_dir / 'progress.json'} is unreadable; resuming from the protocol "
-              f"checkpoints present (last: step {completed + 1})", flush=True)
+        print(
+            f"[kdfplus] warning: {run_dir / 'progress.json'} is unreadable; resuming from the protocol "
+            f"checkpoints present (last: step {completed + 1})",
+            flush=True,
+        )
     for t in range(completed, -1, -1):
         path = run_dir / "protocol" / f"step_{t}.pt"
         try:
@@ -235,9 +254,15 @@ def _restore_point(run_dir: Path) -> tuple[int, dict[str, Any] | None]:
         except (ValueError, OSError) as exc:
             if path.exists():
                 os.replace(path, path.with_name(path.name + ".corrupt"))
-            msg = (f"protocol checkpoint {path} is damaged or missing ({exc}); it was set aside as "
-                   f"{path.name}.corrupt; " + (f"trying step_{t - 1}.pt (step {t + 1} is then redone from its "
-                                               "domain checkpoints)" if t else "the protocol starts from the beginning"))
+            msg = (
+                f"protocol checkpoint {path} is damaged or missing ({exc}); it was set aside as "
+                f"{path.name}.corrupt; "
+                + (
+                    f"trying step_{t - 1}.pt (step {t + 1} is then redone from its domain checkpoints)"
+                    if t
+                    else "the protocol starts from the beginning"
+                )
+            )
             log.warning(msg)
             print(f"[kdfplus] warning: {msg}", flush=True)
     return -1, None
@@ -250,17 +275,23 @@ def _check_memory_fits(cfg: DictConfig, stores: list[DomainStore]) -> None:
         return
     num_pairs, T = int(mem.num_pairs), len(stores)
     if num_pairs < 1:
-        raise ConfigError(f"method.memory.num_pairs={num_pairs} must be >= 1 (paper: 256 pairs = 512 clouds): "
-                          f"method '{cfg.method.name}' replays a memory. Use method=finetune for none.")
+        raise ConfigError(
+            f"method.memory.num_pairs={num_pairs} must be >= 1 (paper: 256 pairs = 512 clouds): "
+            f"method '{cfg.method.name}' replays a memory. Use method=finetune for none."
+        )
     if num_pairs < T:
-        raise ConfigError(f"method.memory.num_pairs={num_pairs} is smaller than the number of domains ({T}): "
-                          "every domain needs at least one pair. Paper: 256 pairs (512 clouds).")
+        raise ConfigError(
+            f"method.memory.num_pairs={num_pairs} is smaller than the number of domains ({T}): "
+            "every domain needs at least one pair. Paper: 256 pairs (512 clouds)."
+        )
     for t, store in enumerate(stores[:-1]):  # the last domain's pairs are never replayed
         share = max(equal_shares(num_pairs, t + 1)) if mem.policy == "equal_domain" else num_pairs // (t + 1)
         anchors = int((store.positives.counts() > 0).sum())
         if anchors < share:
-            raise ConfigError(f"domain '{store.name}' has {anchors} training clouds with a positive but its memory share "
-                              f"is {share} pairs. Fix: lower method.memory.num_pairs or use a larger domain.")
+            raise ConfigError(
+                f"domain '{store.name}' has {anchors} training clouds with a positive but its memory share "
+                f"is {share} pairs. Fix: lower method.memory.num_pairs or use a larger domain."
+            )
 
 
 def requeue_plugins() -> dict[str, Any]:
@@ -309,8 +340,12 @@ class Scores:
         return any(v is not None for row in [*self.R, self.untrained or []] for v in row)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"recall_at_1": self.R, "recall_at_1pct": self.R1pct, "untrained_recall_at_1": self.untrained,
-                "per_group": self.per_group}
+        return {
+            "recall_at_1": self.R,
+            "recall_at_1pct": self.R1pct,
+            "untrained_recall_at_1": self.untrained,
+            "per_group": self.per_group,
+        }
 
     def load_state_dict(self, saved: dict[str, Any]) -> None:
         """A split's saved figures; a split the checkpoint lacks (no validation split then) stays empty."""
@@ -414,7 +449,9 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = build_module(cfg)
     _check_boundary_choices(module, stores)
-    check_writable(run_dir, checkpoint_bytes(sum(p.numel() for p in module.parameters()), module.method.needs_teacher, T))
+    check_writable(
+        run_dir, checkpoint_bytes(sum(p.numel() for p in module.parameters()), module.method.needs_teacher, T)
+    )
     buffer = MemoryBuffer(module.method.num_pairs) if module.method.uses_memory else None
     state = _State(names=names, test=Scores.empty(T), val=Scores.empty(T))
     completed, ckpt = _restore_point(run_dir)
@@ -429,8 +466,11 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
                 continue  # eval.split=both on stores prepared without one (validation.fraction=0)
             scores = getattr(state, split)
             scores.untrained = [float(u[split]["recall_at_1"]) if split in u else None for u in untrained]
-            print(f"[kdfplus] untrained R@1 ({_SPLIT_LABEL[split]}): " + ", ".join(
-                f"{n}={_num(u)}" for n, u in zip(names, scores.untrained)), flush=True)
+            print(
+                f"[kdfplus] untrained R@1 ({_SPLIT_LABEL[split]}): "
+                + ", ".join(f"{n}={_num(u)}" for n, u in zip(names, scores.untrained)),
+                flush=True,
+            )
 
     loggers = _make_loggers(cfg, run_dir, _log_resume_point(state, run_dir, completed)) if writer else []
     module.protocol_loggers = loggers
@@ -444,8 +484,11 @@ def _run_locked(cfg: DictConfig, run_dir: Path, domains: list[dict], on_step, t_
                 log_recall_matrix(loggers, names, state.val.R, prefix="val/")
             if on_step is not None:
                 on_step(t, {"test": state.test.R, "val": state.val.R})
-        summary = (_finish(cfg, state, stores, module.parts, run_dir, loggers, t_start) if writer
-                   else {"run_dir": str(run_dir)})
+        summary = (
+            _finish(cfg, state, stores, module.parts, run_dir, loggers, t_start)
+            if writer
+            else {"run_dir": str(run_dir)}
+        )
     except BaseException:
         finish_loggers(loggers, "failed")
         raise
@@ -462,8 +505,11 @@ def _log_resume_point(state: _State, run_dir: Path, completed: int) -> dict[str,
     steps = 0
     if path is not None:
         steps = int(torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("global_step", 0))
-    return {"keep_until_step": state.step_offset if completed >= 0 else None, "resumed_domain": t,
-            "resumed_before_step": state.step_offset + steps}
+    return {
+        "keep_until_step": state.step_offset if completed >= 0 else None,
+        "resumed_domain": t,
+        "resumed_before_step": state.step_offset + steps,
+    }
 
 
 def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, progress_bar: bool) -> None:
@@ -485,18 +531,28 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
         part.on_domain_start(module, t)
     memory = MemoryDataset(stores, buffer) if buffer is not None and len(buffer) else None
     dm = DomainDataModule(
-        stores[t], t, batch_start=cfg.batch.start, seed=cfg.seed,
-        num_workers=cfg.data.num_workers, eval_batch_size=cfg.eval.batch_size,
-        memory=memory, replay=method.replay, joint_stores=stores[1:] if joint else (),
+        stores[t],
+        t,
+        batch_start=cfg.batch.start,
+        seed=cfg.seed,
+        num_workers=cfg.data.num_workers,
+        eval_batch_size=cfg.eval.batch_size,
+        memory=memory,
+        replay=method.replay,
+        joint_stores=stores[1:] if joint else (),
     )
-    expansion = BatchExpansion(dm.sampler, start=cfg.batch.start, rate=cfg.batch.rate, limit=cfg.batch.limit,
-                               threshold=cfg.batch.threshold)
+    expansion = BatchExpansion(
+        dm.sampler, start=cfg.batch.start, rate=cfg.batch.rate, limit=cfg.batch.limit, threshold=cfg.batch.threshold
+    )
     ckpt_dir = run_dir / "domains" / f"{t}_{names[t]}"
     steps = cfg.checkpoint.every_n_train_steps
     # last.ckpt every `steps` steps (and at each epoch end, which Lightning always does for save_last),
     # or once per epoch; Lightning refuses both intervals on one callback.
     checkpoint = DomainCheckpoint(
-        dirpath=ckpt_dir, save_last=True, save_top_k=0, every_n_epochs=None if steps else 1,
+        dirpath=ckpt_dir,
+        save_last=True,
+        save_top_k=0,
+        every_n_epochs=None if steps else 1,
         every_n_train_steps=steps,
     )
     callbacks = [expansion, CheckpointOnSigterm(), checkpoint, *([RequeueOnWarning()] if requeue_active() else [])]
@@ -505,8 +561,12 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     # Checkpoints are written atomically with a checksum and a previous copy (kdfplus_pl/checkpoints.py).
     plugins = [AtomicCheckpointIO(), *requeue_plugins().get("plugins", [])]
     trainer = instantiate(
-        cfg.trainer, callbacks=callbacks, logger=False,
-        default_root_dir=str(ckpt_dir), reload_dataloaders_every_n_epochs=1, plugins=plugins,
+        cfg.trainer,
+        callbacks=callbacks,
+        logger=False,
+        default_root_dir=str(ckpt_dir),
+        reload_dataloaders_every_n_epochs=1,
+        plugins=plugins,
         # Our pair sampler splits each epoch over DDP ranks itself (data/sampler.py); Lightning's
         # DistributedSampler cannot be put into a batch sampler.
         use_distributed_sampler=False,
@@ -543,8 +603,11 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
         for split, res in _timed_eval(state, module, stores[e], cfg, progress_bar).items():
             getattr(state, split).record(t, e, names[e], res)
             if len(res["per_group"]) > 1:
-                print(f"[kdfplus]   {names[e]} ({_SPLIT_LABEL[split]}): " +
-                      ", ".join(f"{g}={v:.1f}" for g, v in res["per_group"].items()), flush=True)
+                print(
+                    f"[kdfplus]   {names[e]} ({_SPLIT_LABEL[split]}): "
+                    + ", ".join(f"{g}={v:.1f}" for g, v in res["per_group"].items()),
+                    flush=True,
+                )
     if joint:
         # The joint model stands for every step of the protocol: each row of R is its scores, so
         # mR@1 (the last row's mean) is its mean Recall@1 and Forgetting is 0 by construction.
@@ -555,18 +618,26 @@ def _train_domain(cfg, t, state: _State, stores, module, buffer, run_dir: Path, 
     state.batch_history[names[t]] = expansion.history
     if not trainer.fast_dev_run:
         row = {f"recall_at_1/{names[e]}": state.test.R[t][e] for e in eval_domains if state.test.R[t][e] is not None}
-        row.update({f"val/recall_at_1/{names[e]}": state.val.R[t][e] for e in eval_domains
-                    if state.val.R[t][e] is not None})
+        row.update(
+            {f"val/recall_at_1/{names[e]}": state.val.R[t][e] for e in eval_domains if state.val.R[t][e] is not None}
+        )
         for lg in module.protocol_loggers:
             lg.log_metrics({"step": float(t + 1), **row}, step=state.step_offset)
             lg.save()
-    print(f"[kdfplus] after step {t + 1}: " + ", ".join(_step_line(names[e], state.test.R[t][e], state.val.R[t][e])
-                                                      for e in eval_domains)
-          + f"  ({time.perf_counter() - t_dom:.0f} s)", flush=True)
+    print(
+        f"[kdfplus] after step {t + 1}: "
+        + ", ".join(_step_line(names[e], state.test.R[t][e], state.val.R[t][e]) for e in eval_domains)
+        + f"  ({time.perf_counter() - t_dom:.0f} s)",
+        flush=True,
+    )
     if buffer is not None:
         MemoryUpdate(method, buffer, cfg.seed).on_domain_end(trainer, module, dm, t)
-        print(f"[kdfplus] memory after step {t + 1}: " + ", ".join(f"{names[d]}={c}" for d, c in buffer.counts().items())
-              + " pairs", flush=True)
+        print(
+            f"[kdfplus] memory after step {t + 1}: "
+            + ", ".join(f"{names[d]}={c}" for d, c in buffer.counts().items())
+            + " pairs",
+            flush=True,
+        )
 
     state.done = t
     if trainer.is_global_zero:
@@ -608,9 +679,11 @@ def _check_validation(cfg: DictConfig, stores: list[DomainStore]) -> None:
     if "val" in eval_splits(cfg) and "test" not in eval_splits(cfg):
         missing = [st.name for st in stores if not st.has_validation]
         if missing:
-            raise ConfigError(f"eval.split=val, but the domain(s) {missing} have no validation split (prepared with "
-                              "validation.fraction=0). Fix: data.validation.fraction=0.1 (the default), or "
-                              "eval.split=test.")
+            raise ConfigError(
+                f"eval.split=val, but the domain(s) {missing} have no validation split (prepared with "
+                "validation.fraction=0). Fix: data.validation.fraction=0.1 (the default), or "
+                "eval.split=test."
+            )
 
 
 def _check_boundary_choices(module: ContinualLPRModule, stores: list[DomainStore]) -> None:
@@ -619,9 +692,11 @@ def _check_boundary_choices(module: ContinualLPRModule, stores: list[DomainStore
     choosers = [p.part_name for p in module.parts if p.chooses_at_boundary]
     missing = [st.name for st in stores[1:] if not st.has_validation]
     if choosers and missing:
-        raise ConfigError(f"method '{module.method.name}': {choosers} choose a setting at each boundary on the "
-                          f"validation split, but the domain(s) {missing} have none (validation.fraction=0). Fix: "
-                          "data.validation.fraction=0.1 (the default), or a fixed setting (method.fusion.alpha=0.5).")
+        raise ConfigError(
+            f"method '{module.method.name}': {choosers} choose a setting at each boundary on the "
+            f"validation split, but the domain(s) {missing} have none (validation.fraction=0). Fix: "
+            "data.validation.fraction=0.1 (the default), or a fixed setting (method.fusion.alpha=0.5)."
+        )
 
 
 def prune_domain_checkpoints(ckpt_dir: Path) -> None:
@@ -633,7 +708,7 @@ def prune_domain_checkpoints(ckpt_dir: Path) -> None:
     Adam's moments and the teacher); an Optuna sweep multiplies that by its trials.
     ``checkpoint.keep_domain_checkpoints=true`` keeps them (tools/fusion_probe.py reads them).
     """
-    for f in (ckpt_dir.iterdir() if ckpt_dir.is_dir() else ()):
+    for f in ckpt_dir.iterdir() if ckpt_dir.is_dir() else ():
         # Files set aside as damaged (``*.corrupt``) stay for the user to inspect.
         if f.is_file() and f.name.endswith((".ckpt", ".ckpt.prev", ".sha256", ".tmp")):
             f.unlink(missing_ok=True)
@@ -658,18 +733,28 @@ def peak_memory_mb() -> dict[str, float]:
     import sys
 
     kb = 1024.0**2 if sys.platform == "darwin" else 1024.0  # ru_maxrss: bytes on macOS, kilobytes on Linux
-    return {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / kb,
-            "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / kb}
+    return {
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / kb,
+        "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / kb,
+    }
 
 
-def _finish(cfg: DictConfig, state: _State, stores: list[DomainStore], module_parts: list, run_dir: Path,
-            loggers: list, t_start: float) -> dict[str, Any]:
+def _finish(
+    cfg: DictConfig,
+    state: _State,
+    stores: list[DomainStore],
+    module_parts: list,
+    run_dir: Path,
+    loggers: list,
+    t_start: float,
+) -> dict[str, Any]:
     """results.json over the completed steps (test figures at the top level, the validation split's in
     its ``val`` block), plots and the printed tables."""
     names, T = state.names, len(state.names)
     k = state.done + 1
     # The joint upper bound is its own row in the tables ("Joint" in the paper's), not fine-tuning.
     method = "joint" if is_joint(cfg) else cfg.method.name
+
     # A run stopped early (protocol.stop_after) reports the protocol of its first k domains.
     def first_k(M: list[list[float | None]]) -> list[list[float | None]]:
         return [row[:k] for row in M[:k]]
@@ -680,8 +765,11 @@ def _finish(cfg: DictConfig, state: _State, stores: list[DomainStore], module_pa
     R, R_val = first_k(state.test.R), first_k(state.val.R)
     val = None
     if state.val.evaluated():
-        val = {**recall_summary(names[:k], R_val, first_k(state.val.R1pct)),
-               "untrained_recall_at_1": first(state.val.untrained), "recall_at_1_per_group": state.val.per_group}
+        val = {
+            **recall_summary(names[:k], R_val, first_k(state.val.R1pct)),
+            "untrained_recall_at_1": first(state.val.untrained),
+            "recall_at_1_per_group": state.val.per_group,
+        }
     results = write_results_json(
         run_dir / "results.json",
         domains=names[:k],
@@ -691,35 +779,53 @@ def _finish(cfg: DictConfig, state: _State, stores: list[DomainStore], module_pa
         backbone=cfg.backbone.name,
         seed=int(cfg.seed),
         config=OmegaConf.to_container(cfg, resolve=True),
-        extra={"val": val, "eval_split": str(cfg.eval.get("split", "both")),
-               "batch_size_history": state.batch_history, "run_dir": str(run_dir),
-               "untrained_recall_at_1": first(state.test.untrained), "wall_time_s": time.perf_counter() - t_start,
-               "completed_steps": k, "protocol_domains": names, "train_steps": state.step_offset,
-               "recall_at_1_per_group": state.test.per_group, "nonfinite_steps_skipped": state.nonfinite_steps,
-               "parts": {p.part_name: p.summary() for p in module_parts if p.summary()},
-               "eval_time_s": state.eval_seconds, "machine": machine_info(), "code_commit": code_commit(),
-               "generator_version": generator_version([st.manifest for st in stores]), **peak_memory_mb()},
+        extra={
+            "val": val,
+            "eval_split": str(cfg.eval.get("split", "both")),
+            "batch_size_history": state.batch_history,
+            "run_dir": str(run_dir),
+            "untrained_recall_at_1": first(state.test.untrained),
+            "wall_time_s": time.perf_counter() - t_start,
+            "completed_steps": k,
+            "protocol_domains": names,
+            "train_steps": state.step_offset,
+            "recall_at_1_per_group": state.test.per_group,
+            "nonfinite_steps_skipped": state.nonfinite_steps,
+            "parts": {p.part_name: p.summary() for p in module_parts if p.summary()},
+            "eval_time_s": state.eval_seconds,
+            "machine": machine_info(),
+            "code_commit": code_commit(),
+            "generator_version": generator_version([st.manifest for st in stores]),
+            **peak_memory_mb(),
+        },
     )
     tested = state.test.evaluated()
     heatmap = None
     if tested:
-        heatmap = plot_recall_heatmap(names[:k], R, run_dir / "recall_matrix.png",
-                                      title=f"{method} / {cfg.backbone.name}: Recall@1, test sets")
+        heatmap = plot_recall_heatmap(
+            names[:k], R, run_dir / "recall_matrix.png", title=f"{method} / {cfg.backbone.name}: Recall@1, test sets"
+        )
         plot_curves(names[:k], R, run_dir / "curves.png")
     if val is not None:
-        val_heatmap = plot_recall_heatmap(names[:k], R_val, run_dir / "recall_matrix_val.png",
-                                          title=f"{method} / {cfg.backbone.name}: Recall@1, validation split")
+        val_heatmap = plot_recall_heatmap(
+            names[:k],
+            R_val,
+            run_dir / "recall_matrix_val.png",
+            title=f"{method} / {cfg.backbone.name}: Recall@1, validation split",
+        )
         log_recall_matrix(loggers, names[:k], R_val, heatmap_png=val_heatmap, prefix="val/")
         heatmap = heatmap or val_heatmap
     log_recall_matrix(loggers, names[:k], R, heatmap_png=heatmap if tested else None, summary=results)
     if tested:
         print(format_recall_table(names[:k], R, title="test sets (the published protocol)"), flush=True)
     if val is not None:
-        print(format_recall_table(names[:k], R_val, title="validation split (what settings are chosen on)"),
-              flush=True)
+        print(format_recall_table(names[:k], R_val, title="validation split (what settings are chosen on)"), flush=True)
     if k < T:
         print(f"[kdfplus] stopped after step {k}/{T} (protocol.stop_after); rerun without it to continue.", flush=True)
     print(f"[kdfplus] results: {run_dir / 'results.json'}  heatmap: {heatmap}", flush=True)
-    print(f"[kdfplus] wall time {results['wall_time_s']:.0f} s, peak memory {results['peak_rss_mb']:.0f} MB "
-          f"(largest child process {results['peak_rss_children_mb']:.0f} MB)", flush=True)
+    print(
+        f"[kdfplus] wall time {results['wall_time_s']:.0f} s, peak memory {results['peak_rss_mb']:.0f} MB "
+        f"(largest child process {results['peak_rss_children_mb']:.0f} MB)",
+        flush=True,
+    )
     return {"run_dir": str(run_dir), **results}

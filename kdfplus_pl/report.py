@@ -103,13 +103,15 @@ def recall_summary(domains: Sequence[str], recall_at_1: Any, recall_at_1pct: Any
         if P.shape != M.shape:
             raise ValueError(f"recall_at_1pct shape {P.shape} differs from recall_at_1 shape {M.shape}")
         out["recall_at_1pct"] = _matrix_to_list(P)
-    out.update({
-        "mean_recall_at_1": _or_nan(mean_recall_at_1, M),
-        "forgetting": _or_nan(forgetting, M),
-        "forgetting_common": _or_nan(forgetting_common, M),
-        "mean_recall_at_1_curve": mean_recall_curve(M),
-        "forgetting_curve": forgetting_curve(M),
-    })
+    out.update(
+        {
+            "mean_recall_at_1": _or_nan(mean_recall_at_1, M),
+            "forgetting": _or_nan(forgetting, M),
+            "forgetting_common": _or_nan(forgetting_common, M),
+            "mean_recall_at_1_curve": mean_recall_curve(M),
+            "forgetting_curve": forgetting_curve(M),
+        }
+    )
     return out
 
 
@@ -136,7 +138,10 @@ def write_results_json(
     Metrics that a partial matrix cannot define are ``null``; NaN is never written.
     A matrix of the wrong shape raises ValueError.
     """
-    result: dict[str, Any] = {"domains": [str(d) for d in domains], **recall_summary(domains, recall_at_1, recall_at_1pct)}
+    result: dict[str, Any] = {
+        "domains": [str(d) for d in domains],
+        **recall_summary(domains, recall_at_1, recall_at_1pct),
+    }
     result.update(
         {
             "method": method,
@@ -229,16 +234,15 @@ def _draw_heatmap(ax, domains: Sequence[str], M: np.ndarray, fontsize: int = 9):
             v = M[l, t]
             if not math.isnan(v):
                 # dark cells (low recall in viridis) get white text
-                ax.text(t, l, f"{v:.1f}", ha="center", va="center",
-                        color="white" if v < 60 else "black", fontsize=fontsize)
+                ax.text(
+                    t, l, f"{v:.1f}", ha="center", va="center", color="white" if v < 60 else "black", fontsize=fontsize
+                )
     ax.set_xticks(range(T), labels=domains, rotation=30, ha="right")
     ax.set_yticks(range(T), labels=[f"{k + 1}. {d}" for k, d in enumerate(domains)])
     return im
 
 
-def plot_recall_heatmap(
-    domains: Sequence[str], R: Any, path: str | os.PathLike, title: str | None = None
-) -> Path:
+def plot_recall_heatmap(domains: Sequence[str], R: Any, path: str | os.PathLike, title: str | None = None) -> Path:
     """Heat map of the recall matrix, cells annotated, grey where not evaluated."""
     M = _recall_matrix(R)
     domains = _check_domains(domains, M)
@@ -276,8 +280,9 @@ def plot_heatmap_grid(cells: dict[tuple[str, str], tuple[Sequence[str], Any]], p
     return _save(fig, path)
 
 
-def plot_first_domain_curves(curves: dict[str, tuple[list[float], list[float | None]]], path: str | os.PathLike,
-                             domain: str = "the first domain") -> Path:
+def plot_first_domain_curves(
+    curves: dict[str, tuple[list[float], list[float | None]]], path: str | os.PathLike, domain: str = "the first domain"
+) -> Path:
     """The paper's Fig. 1: per method, R@1 on the first domain after each step (solid) and Forgetting (dashed)."""
     fig = _new_figure((7.0, 4.5))
     ax = fig.add_subplot(1, 1, 1)

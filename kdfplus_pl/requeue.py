@@ -59,15 +59,23 @@ def requeue_job(where: str) -> None:
     if process_rank() != 0:
         return
     job = slurm_job_id()
-    print(f"[kdfplus] SLURM warning signal {where}: requeueing job {job}; the requeued job resumes from "
-          "the last checkpoint", file=sys.stderr, flush=True)
+    print(
+        f"[kdfplus] SLURM warning signal {where}: requeueing job {job}; the requeued job resumes from "
+        "the last checkpoint",
+        file=sys.stderr,
+        flush=True,
+    )
     try:
         rc = subprocess.call(["scontrol", "requeue", job]) if job else f"no numeric SLURM job id ({job!r})"
     except OSError as exc:  # no scontrol on this node's PATH
         rc = f"{type(exc).__name__}: {exc}"
     if rc != 0:
-        print(f"[kdfplus] warning: `scontrol requeue {job}` failed ({rc}); rerun the same command to resume "
-              "from the last checkpoint", file=sys.stderr, flush=True)
+        print(
+            f"[kdfplus] warning: `scontrol requeue {job}` failed ({rc}); rerun the same command to resume "
+            "from the last checkpoint",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 class _Warning:

@@ -79,7 +79,9 @@ class RunLock:
                 "finish, or give this run its own folder (output.run_dir=..., or a different seed / setting)."
             ) from None
         os.ftruncate(fd, 0)
-        os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}, since {time.strftime('%Y-%m-%d %H:%M:%S')}".encode())
+        os.write(
+            fd, f"pid {os.getpid()} on {socket.gethostname()}, since {time.strftime('%Y-%m-%d %H:%M:%S')}".encode()
+        )
         self.fd = fd
         return self
 
@@ -112,8 +114,11 @@ def config_changes(old: dict, new: dict, ignore: tuple[str, ...]) -> list[str]:
     def ignored(key: str) -> bool:
         return any(key == i or key.startswith(i + ".") for i in ignore)
 
-    return [f"{k}: {json.dumps(a.get(k, '<absent>'), default=str)} -> {json.dumps(b.get(k, '<absent>'), default=str)}"
-            for k in sorted(set(a) | set(b)) if not ignored(k) and a.get(k, "<absent>") != b.get(k, "<absent>")]
+    return [
+        f"{k}: {json.dumps(a.get(k, '<absent>'), default=str)} -> {json.dumps(b.get(k, '<absent>'), default=str)}"
+        for k in sorted(set(a) | set(b))
+        if not ignored(k) and a.get(k, "<absent>") != b.get(k, "<absent>")
+    ]
 
 
 def check_config_unchanged(run_dir: Path, new: dict, ignore: tuple[str, ...]) -> None:

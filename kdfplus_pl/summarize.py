@@ -21,11 +21,26 @@ import sys
 from pathlib import Path
 from typing import Any
 
-KEEP = ("domains", "recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "method", "backbone",
-        "seed", "untrained_recall_at_1", "wall_time_s", "peak_rss_mb",
-        # Another CPU or thread count trains on another trajectory (docs/choices.md): a kept run says which,
-        # and on which code and benchmark generator (null for real data).
-        "machine", "code_commit", "generator_version", "eval_split", "parts")
+KEEP = (
+    "domains",
+    "recall_at_1",
+    "mean_recall_at_1",
+    "forgetting",
+    "forgetting_common",
+    "method",
+    "backbone",
+    "seed",
+    "untrained_recall_at_1",
+    "wall_time_s",
+    "peak_rss_mb",
+    # Another CPU or thread count trains on another trajectory (docs/choices.md): a kept run says which,
+    # and on which code and benchmark generator (null for real data).
+    "machine",
+    "code_commit",
+    "generator_version",
+    "eval_split",
+    "parts",
+)
 # The validation split's figures that a trimmed copy keeps (``--split val`` tabulates them).
 VAL_KEEP = ("recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "untrained_recall_at_1")
 SPLIT_KEYS = ("recall_at_1", "mean_recall_at_1", "forgetting", "forgetting_common", "untrained_recall_at_1")
@@ -61,13 +76,17 @@ def _fmt(values: list[float]) -> str:
 
 def table(results: list[dict[str, Any]]) -> str:
     groups = _groups(results)
-    lines = ["| method | backbone | seeds | mR@1 ↑ | F ↓ (paper) | F (common) | R@1 after training, per domain |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| method | backbone | seeds | mR@1 ↑ | F ↓ (paper) | F (common) | R@1 after training, per domain |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for (method, backbone), rs in sorted(groups.items()):
         diag = [_fmt([r["recall_at_1"][t][t] for r in rs]) for t in range(len(rs[0]["domains"]))]
-        lines.append(f"| {method} | {backbone} | {len(rs)} | {_fmt([r['mean_recall_at_1'] for r in rs])} | "
-                     f"{_fmt([r['forgetting'] for r in rs])} | {_fmt([r['forgetting_common'] for r in rs])} | "
-                     f"{' / '.join(diag)} |")
+        lines.append(
+            f"| {method} | {backbone} | {len(rs)} | {_fmt([r['mean_recall_at_1'] for r in rs])} | "
+            f"{_fmt([r['forgetting'] for r in rs])} | {_fmt([r['forgetting_common'] for r in rs])} | "
+            f"{' / '.join(diag)} |"
+        )
     return "\n".join(lines)
 
 
@@ -94,10 +113,13 @@ def one_run_per_seed(results: list[dict[str, Any]], files: list[str], keep_newes
         if not keep_newest:
             raise SystemExit(
                 f"kdfplus-report: error: {files[j]} and {files[i]} are both {key[0]} on {key[1]}, seed {key[2]}; "
-                "pass one of them, --tag a variant apart (e.g. --tag _w0.01), or --keep-newest")
+                "pass one of them, --tag a variant apart (e.g. --tag _w0.01), or --keep-newest"
+            )
         newer, older = (i, j) if Path(files[i]).stat().st_mtime >= Path(files[j]).stat().st_mtime else (j, i)
-        print(f"kdfplus-report: keeping {files[newer]}, dropping {files[older]} (same method, backbone and seed)",
-              file=sys.stderr)
+        print(
+            f"kdfplus-report: keeping {files[newer]}, dropping {files[older]} (same method, backbone and seed)",
+            file=sys.stderr,
+        )
         chosen[key] = newer
     return [results[i] for i in sorted(chosen.values())]
 
@@ -108,8 +130,10 @@ def on_split(result: dict[str, Any], split: str, name: str) -> dict[str, Any]:
         return result
     val = result.get("val")
     if not isinstance(val, dict) or val.get("recall_at_1") is None:
-        raise SystemExit(f"kdfplus-report: error: {name} has no validation figures (a run without a validation "
-                         "split, or measured before it existed); drop it, or tabulate the test figures (--split test)")
+        raise SystemExit(
+            f"kdfplus-report: error: {name} has no validation figures (a run without a validation "
+            "split, or measured before it existed); drop it, or tabulate the test figures (--split test)"
+        )
     return {**result, **{k: val.get(k) for k in SPLIT_KEYS}}
 
 
@@ -125,10 +149,14 @@ def mixed_provenance(results: list[dict[str, Any]]) -> list[str]:
     out = []
     for (backbone, seed), kinds in sorted(seen.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
         if len(kinds) > 1:
-            parts = "; ".join(f"{sorted(ms)} on {cpu or '?'}, {threads or '?'} thread(s), commit "
-                              f"{(commit or '?')[:12]}" for (cpu, threads, commit), ms in kinds.items())
-            out.append(f"{backbone} seed {seed} mixes machines or commits: {parts}. Differences between these "
-                       "rows include the machine's or the code's, not only the method's.")
+            parts = "; ".join(
+                f"{sorted(ms)} on {cpu or '?'}, {threads or '?'} thread(s), commit {(commit or '?')[:12]}"
+                for (cpu, threads, commit), ms in kinds.items()
+            )
+            out.append(
+                f"{backbone} seed {seed} mixes machines or commits: {parts}. Differences between these "
+                "rows include the machine's or the code's, not only the method's."
+            )
     return out
 
 
@@ -146,7 +174,9 @@ def paper_table(results: list[dict[str, Any]]) -> tuple[str, list[list[str]]]:
     means = {(m, b, k): _mean([r[k] for r in groups.get((m, b), [])]) for m in methods for b, k in cols}
     # The overall mean is over every backbone of the table, so only a method run on all of them has one:
     # a mean over a subset would rank it against others on easier columns (the paper's overall is over all three).
-    per_backbone = {(m, k): [means[(m, b, k)] for b in backbones] for m in methods for k in ("mean_recall_at_1", "forgetting")}
+    per_backbone = {
+        (m, k): [means[(m, b, k)] for b in backbones] for m in methods for k in ("mean_recall_at_1", "forgetting")
+    }
     overall = {key: None if None in vals else statistics.mean(vals) for key, vals in per_backbone.items()}
     best = {}
     for key in [*cols, *[("overall", k) for k in ("mean_recall_at_1", "forgetting")]]:
@@ -154,7 +184,12 @@ def paper_table(results: list[dict[str, Any]]) -> tuple[str, list[list[str]]]:
         vals = {m: v for m, v in vals.items() if v is not None}
         if vals:
             best[key] = (max if key[1] == "mean_recall_at_1" else min)(vals, key=vals.get)
-    header = ["method", *[f"{b} {'mR@1 ↑' if k == 'mean_recall_at_1' else 'F ↓'}" for b, k in cols], "overall mR@1 ↑", "overall F ↓"]
+    header = [
+        "method",
+        *[f"{b} {'mR@1 ↑' if k == 'mean_recall_at_1' else 'F ↓'}" for b, k in cols],
+        "overall mR@1 ↑",
+        "overall F ↓",
+    ]
     rows = []
     for m in methods:
         row = [m]
@@ -189,7 +224,9 @@ def figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
             if b == backbone:
                 first = [row[0] for row in R]
                 # Forgetting of the first domain after step l: its best score so far minus its current one.
-                forget = [None] + [max(v for v in first[: l + 1] if v is not None) - first[l] for l in range(1, len(first))]
+                forget = [None] + [
+                    max(v for v in first[: l + 1] if v is not None) - first[l] for l in range(1, len(first))
+                ]
                 curves[m] = (first, forget)
         first = next(d for (m, b), (d, _) in cells.items() if b == backbone)[0]
         paths.append(plot_first_domain_curves(curves, out / f"first_domain_curves_{backbone}.png", domain=first))
@@ -200,22 +237,34 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("files", nargs="+", help="results.json files")
     ap.add_argument("--collect", help="folder to keep trimmed copies in (named method-backbone-seedN.json)")
-    ap.add_argument("--tag", help="appended to each run's method name, to keep variants of one preset apart "
-                                  "(e.g. --tag _w0.01 for a run with method.rehearsal.weight=0.01)")
-    ap.add_argument("--keep-newest", action="store_true",
-                    help="of two runs with the same method, backbone and seed keep the newer file (default: refuse)")
+    ap.add_argument(
+        "--tag",
+        help="appended to each run's method name, to keep variants of one preset apart "
+        "(e.g. --tag _w0.01 for a run with method.rehearsal.weight=0.01)",
+    )
+    ap.add_argument(
+        "--keep-newest",
+        action="store_true",
+        help="of two runs with the same method, backbone and seed keep the newer file (default: refuse)",
+    )
     ap.add_argument("--csv", help="also write the Table II layout as CSV here")
     ap.add_argument("--figures", help="folder for the heat-map grid and the first-domain curves (PNG)")
-    ap.add_argument("--split", choices=("test", "val"), default="test",
-                    help="tabulate the test sets' figures (default) or the validation split's")
+    ap.add_argument(
+        "--split",
+        choices=("test", "val"),
+        default="test",
+        help="tabulate the test sets' figures (default) or the validation split's",
+    )
     args = ap.parse_args(argv)
     results = []
     for f in args.files:
         try:
             r = json.loads(Path(f).read_text())
         except FileNotFoundError:
-            ap.error(f"{f} does not exist. A run writes results.json when it ends (or stops at "
-                     "protocol.stop_after); pass only finished runs' files.")
+            ap.error(
+                f"{f} does not exist. A run writes results.json when it ends (or stops at "
+                "protocol.stop_after); pass only finished runs' files."
+            )
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             ap.error(f"{f} is not a results.json ({exc}). Rerun that run's command to rewrite it.")
         except OSError as exc:  # a folder, an unreadable file
@@ -225,8 +274,10 @@ def main(argv: list[str] | None = None) -> None:
         r = trim(r) if "config" in r else r
         missing = [k for k in REQUIRED if r.get(k) is None]
         if missing:
-            ap.error(f"{f} lacks {', '.join(missing)}: it is not a whole kdfplus-train results.json. "
-                     "Rerun that run's command to rewrite it.")
+            ap.error(
+                f"{f} lacks {', '.join(missing)}: it is not a whole kdfplus-train results.json. "
+                "Rerun that run's command to rewrite it."
+            )
         results.append(r)
         if args.tag:
             results[-1]["method"] = f"{results[-1]['method']}{args.tag}"

@@ -52,15 +52,34 @@ from kdfplus_pl.requeue import requeue_on_warning
 from kdfplus_pl.utils import process_rank
 
 FINISHED = ("COMPLETE", "PRUNED", "FAIL")
-SPEC_KEYS = ("study_name", "objectives", "directions", "n_trials", "sampler", "pruner", "overrides", "params", "storage")
+SPEC_KEYS = (
+    "study_name",
+    "objectives",
+    "directions",
+    "n_trials",
+    "sampler",
+    "pruner",
+    "overrides",
+    "params",
+    "storage",
+)
 # The numeric results of a protocol run (its summary / results.json): report.write_results_json's metrics
 # and protocol._finish's extras, ``val.<key>`` for the validation split's block. Neither module exposes
 # them as a list, so this is the one place; test_local_sweep_three_trials_kdf_plus checks it against a
 # real run's results.json.
 TEST_OBJECTIVES = ("mean_recall_at_1", "forgetting", "forgetting_common")  # figures of the test sets
 VAL_OBJECTIVES = tuple(f"val.{k}" for k in TEST_OBJECTIVES)  # the same figures on the validation split
-OBJECTIVE_KEYS = (*VAL_OBJECTIVES, *TEST_OBJECTIVES, "wall_time_s", "eval_time_s", "train_steps", "completed_steps",
-                  "nonfinite_steps_skipped", "peak_rss_mb", "peak_rss_children_mb")
+OBJECTIVE_KEYS = (
+    *VAL_OBJECTIVES,
+    *TEST_OBJECTIVES,
+    "wall_time_s",
+    "eval_time_s",
+    "train_steps",
+    "completed_steps",
+    "nonfinite_steps_skipped",
+    "peak_rss_mb",
+    "peak_rss_children_mb",
+)
 # The one way to rank trials on test figures; the study records that it was given.
 TUNE_ON_TEST_FLAG = "--tune-on-test-sets"
 DIRECTIONS = ("maximize", "minimize")
@@ -72,7 +91,9 @@ def _interval(key: str, value, where: str):
 
     tags = set(value.tags or ())
     if tags - {"log", "int"}:
-        raise ConfigError(f"{where} {key}: unknown tag(s) {sorted(tags - {'log', 'int'})}; an interval takes log and int.")
+        raise ConfigError(
+            f"{where} {key}: unknown tag(s) {sorted(tags - {'log', 'int'})}; an interval takes log and int."
+        )
     log, lo, hi = "log" in tags, value.start, value.end
     # Hydra parses interval bounds as floats: tag(int, ...) (or int(interval(...))) asks for integers.
     if "int" in tags or (isinstance(lo, int) and isinstance(hi, int)):
@@ -84,8 +105,10 @@ def _interval(key: str, value, where: str):
     if lo > hi:
         raise ConfigError(f"{where} {key}: interval({lo}, {hi}) is reversed. Fix: interval({hi}, {lo}).")
     if log and lo <= 0:
-        raise ConfigError(f"{where} {key}: a log interval needs a lower bound > 0, got interval({lo}, {hi}). "
-                          f"Fix: a positive lower bound (e.g. {hi / 100:g}) or drop the log tag.")
+        raise ConfigError(
+            f"{where} {key}: a log interval needs a lower bound > 0, got interval({lo}, {hi}). "
+            f"Fix: a positive lower bound (e.g. {hi / 100:g}) or drop the log tag."
+        )
     return kind(lo, hi, log=log)
 
 
@@ -93,8 +116,10 @@ def _range(key: str, value, where: str) -> list[int]:
     bounds = (value.start, value.stop, value.step)
     # int() would truncate range(0.1, 0.5, 0.1) to range(0, 0, 0).
     if any(b != int(b) for b in bounds):
-        raise ConfigError(f"{where} {key}: range() takes integers here, got range{bounds}. For floats use "
-                          "choice(...) or interval(...).")
+        raise ConfigError(
+            f"{where} {key}: range() takes integers here, got range{bounds}. For floats use "
+            "choice(...) or interval(...)."
+        )
     values = list(range(*(int(b) for b in bounds)))
     if not values:
         raise ConfigError(f"{where} {key}: range{bounds} is empty. Fix: range(start, stop[, step]) with start < stop.")
@@ -138,7 +163,9 @@ def _read_spec(path: Path) -> dict[str, Any]:
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc}). Fix the syntax where it points.") from exc
     if not isinstance(spec, dict):
-        raise ConfigError(f"{path}: a sweep spec is a mapping with the keys {list(SPEC_KEYS)}, not {type(spec).__name__}.")
+        raise ConfigError(
+            f"{path}: a sweep spec is a mapping with the keys {list(SPEC_KEYS)}, not {type(spec).__name__}."
+        )
     unknown = sorted(set(spec) - set(SPEC_KEYS))
     if unknown:  # a misspelt `params:` would otherwise sweep nothing
         raise ConfigError(f"{path}: unknown key(s) {unknown}; a sweep spec takes {list(SPEC_KEYS)}.")
@@ -152,8 +179,10 @@ def _check_goals(path: Path, objectives, directions) -> None:
             raise ConfigError(f"{path}: {key} must be a non-empty list, got {items!r}.")
     bad = [o for o in objectives if o not in OBJECTIVE_KEYS]
     if bad:
-        raise ConfigError(f"{path}: objectives {bad} are not numeric keys of a run's results.json. "
-                          f"Choose from {list(OBJECTIVE_KEYS)}.")
+        raise ConfigError(
+            f"{path}: objectives {bad} are not numeric keys of a run's results.json. "
+            f"Choose from {list(OBJECTIVE_KEYS)}."
+        )
     bad = [d for d in directions if d not in DIRECTIONS]
     if bad:
         raise ConfigError(f"{path}: directions {bad}: each direction is one of {list(DIRECTIONS)}.")
@@ -199,8 +228,9 @@ def _build(kinds: dict, cfg: dict, default: str, where: str):
     try:
         return kinds[name](**cfg)
     except (TypeError, ValueError) as exc:  # an unknown keyword; a value Optuna refuses (population_size=1)
-        raise ConfigError(f"{where}: {exc}. Fix: its keys besides name are the arguments of Optuna's "
-                          f"{kinds[name].__name__}.") from exc
+        raise ConfigError(
+            f"{where}: {exc}. Fix: its keys besides name are the arguments of Optuna's {kinds[name].__name__}."
+        ) from exc
 
 
 def _sampler(spec: dict[str, Any]):
@@ -216,8 +246,11 @@ def _sampler(spec: dict[str, Any]):
             raise ConfigError(f"{where}: seed={cfg['seed']!r} must be an integer (or null).")
         # Each worker its own stream, or parallel workers would propose the same points.
         cfg["seed"] = cfg["seed"] + zlib.crc32(worker_id().encode()) % 10_000
-    kinds = {"tpe": optuna.samplers.TPESampler, "nsga2": optuna.samplers.NSGAIISampler,
-             "random": optuna.samplers.RandomSampler}
+    kinds = {
+        "tpe": optuna.samplers.TPESampler,
+        "nsga2": optuna.samplers.NSGAIISampler,
+        "random": optuna.samplers.RandomSampler,
+    }
     return _build(kinds, cfg, "tpe", where)
 
 
@@ -249,8 +282,10 @@ def storage_for(spec: dict[str, Any], storage: str | None, root: Path, create: b
     if "://" in target:
         return target
     if not create and not Path(target).exists():
-        raise ConfigError(f"the journal {target} does not exist, so there is no study {spec['study_name']!r} to read. "
-                          "Fix: pass the sweep's --root (or --storage), the one its workers were started with.")
+        raise ConfigError(
+            f"the journal {target} does not exist, so there is no study {spec['study_name']!r} to read. "
+            "Fix: pass the sweep's --root (or --storage), the one its workers were started with."
+        )
     Path(target).parent.mkdir(parents=True, exist_ok=True)
     return JournalStorage(JournalFileBackend(target, lock_obj=JournalFileOpenLock(target)))
 
@@ -266,8 +301,14 @@ def open_study(spec: dict[str, Any], storage):
     """Create the study or join it (workers)."""
     import optuna
 
-    return optuna.create_study(storage=storage, study_name=spec["study_name"], directions=spec["directions"],
-                               sampler=_sampler(spec), pruner=_pruner(spec), load_if_exists=True)
+    return optuna.create_study(
+        storage=storage,
+        study_name=spec["study_name"],
+        directions=spec["directions"],
+        sampler=_sampler(spec),
+        pruner=_pruner(spec),
+        load_if_exists=True,
+    )
 
 
 def load_study(spec: dict[str, Any], storage):
@@ -275,11 +316,14 @@ def load_study(spec: dict[str, Any], storage):
     import optuna
 
     try:
-        return optuna.load_study(storage=storage, study_name=spec["study_name"], sampler=_sampler(spec),
-                                 pruner=_pruner(spec))
+        return optuna.load_study(
+            storage=storage, study_name=spec["study_name"], sampler=_sampler(spec), pruner=_pruner(spec)
+        )
     except KeyError as exc:  # Optuna's "no such study"
-        raise ConfigError(f"no study {spec['study_name']!r} in {_storage_label(storage)}. Fix: pass the sweep's "
-                          "--root (or --storage), the one its workers were started with.") from exc
+        raise ConfigError(
+            f"no study {spec['study_name']!r} in {_storage_label(storage)}. Fix: pass the sweep's "
+            "--root (or --storage), the one its workers were started with."
+        ) from exc
 
 
 # ------------------------------------------------------------------------------- workers
@@ -312,8 +356,11 @@ class Heartbeat:
                 # A shared file system's hiccup (stale NFS handle, quota) must not end the beat: reap would
                 # then fail a live trial. Say so once per outage and try again next period.
                 if not failing:
-                    print(f"[kdfplus-sweep] heartbeat {self.path}: {exc}; retrying every {self.period:g} s",
-                          file=sys.stderr, flush=True)
+                    print(
+                        f"[kdfplus-sweep] heartbeat {self.path}: {exc}; retrying every {self.period:g} s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                 failing = True
             self._stop.wait(self.period)
 
@@ -346,8 +393,14 @@ def _override(key: str, value: Any) -> str:
 def _trial_overrides(spec, params: dict[str, Any], number: int, overrides: list[str], root: Path) -> list[str]:
     """What a trial's config is composed from: the spec's overrides, the command line's, the trial's params."""
     run_dir = root / "trials" / f"{number:04d}"
-    return [*(spec.get("overrides") or []), *overrides, *(_override(k, v) for k, v in params.items()),
-            f"output.run_dir={run_dir}", f"+sweep.study={spec['study_name']}", f"+sweep.trial={number}"]
+    return [
+        *(spec.get("overrides") or []),
+        *overrides,
+        *(_override(k, v) for k, v in params.items()),
+        f"output.run_dir={run_dir}",
+        f"+sweep.study={spec['study_name']}",
+        f"+sweep.trial={number}",
+    ]
 
 
 def result_value(results: dict[str, Any], key: str) -> Any:
@@ -422,13 +475,17 @@ def _check_one_process(cfg) -> None:
     devices = trainer.get("devices", 1)
     n = _device_count(devices, str(trainer.get("accelerator", "auto")))
     if n is None or n > 1 or int(trainer.get("num_nodes", 1) or 1) > 1:
-        raise ConfigError(f"trainer.devices={devices} (trainer.num_nodes={trainer.get('num_nodes', 1)}): a sweep runs "
-                          "one device per trial, in one process. Fix: trainer.devices=1 trainer.num_nodes=1, and run "
-                          "more workers (more array tasks: sbatch --array=0-N slurm/sweep_array.sbatch) for more "
-                          "trials at once.")
+        raise ConfigError(
+            f"trainer.devices={devices} (trainer.num_nodes={trainer.get('num_nodes', 1)}): a sweep runs "
+            "one device per trial, in one process. Fix: trainer.devices=1 trainer.num_nodes=1, and run "
+            "more workers (more array tasks: sbatch --array=0-N slurm/sweep_array.sbatch) for more "
+            "trials at once."
+        )
     if process_rank() > 0:
-        raise ConfigError(f"this worker is process rank {process_rank()} (RANK / SLURM_PROCID): a worker is one process. "
-                          "Fix: launch one task per worker (srun --ntasks=1) and more array tasks for more workers.")
+        raise ConfigError(
+            f"this worker is process rank {process_rank()} (RANK / SLURM_PROCID): a worker is one process. "
+            "Fix: launch one task per worker (srun --ntasks=1) and more array tasks for more workers."
+        )
 
 
 def _culprits(text: str, sources: list[tuple[str, str]]) -> list[str]:
@@ -451,16 +508,23 @@ def preflight(spec, overrides: list[str], root: Path):
     point = lower_corner(spec["space"])
 
     def refuse(exc: BaseException) -> ConfigError:
-        sources = [*((spec["path"], o) for o in spec.get("overrides") or []), *(("command line", o) for o in overrides),
-                   *((f"{spec['path']} params", _override(k, v)) for k, v in point.items())]
+        sources = [
+            *((spec["path"], o) for o in spec.get("overrides") or []),
+            *(("command line", o) for o in overrides),
+            *((f"{spec['path']} params", _override(k, v)) for k, v in point.items()),
+        ]
         text = f"{exc} ({exc.__cause__})" if exc.__cause__ else str(exc)  # Hydra keeps the reason in the cause
         named = _culprits(text, sources)
         return ConfigError(
             f"a trial's config does not compose or validate: {type(exc).__name__}: {text}\n"
-            + (f"The override(s) at fault: {', '.join(named)}. " if named else
-               f"Overrides: {spec.get('overrides') or []} from {spec['path']}, {overrides} from the command line. ")
+            + (
+                f"The override(s) at fault: {', '.join(named)}. "
+                if named
+                else f"Overrides: {spec.get('overrides') or []} from {spec['path']}, {overrides} from the command line. "
+            )
             + f"Checked at the space's lower corner {point}. Fix the key or value (a key the config lacks needs a "
-            "leading '+'); no trial was created.")
+            "leading '+'); no trial was created."
+        )
 
     # TypeError / ValueError: a value of the wrong type meeting a check (optim.lr=abc).
     errors = (HydraException, OmegaConfBaseException, KdfError, TypeError, ValueError)
@@ -488,14 +552,21 @@ def _check_reads_validation(spec, cfg) -> None:
     if not (ranks_on_val or prunes_on_val):
         return
     if str(cfg.eval.get("split", "both")) == "test":
-        raise ConfigError(f"{spec['path']}: the study reads the validation split ({spec['objectives']}, and its pruner), "
-                          "but the trials' config has eval.split=test. Fix: eval.split=both (the default) or val.")
+        raise ConfigError(
+            f"{spec['path']}: the study reads the validation split ({spec['objectives']}, and its pruner), "
+            "but the trials' config has eval.split=test. Fix: eval.split=both (the default) or val."
+        )
     data_fraction = (cfg.data.get("validation") or {}).get("fraction", 0.1)
-    off = [d["name"] for d in domain_configs(cfg)
-           if float((d.get("validation") or {}).get("fraction", data_fraction)) == 0.0]
+    off = [
+        d["name"]
+        for d in domain_configs(cfg)
+        if float((d.get("validation") or {}).get("fraction", data_fraction)) == 0.0
+    ]
     if off:
-        raise ConfigError(f"{spec['path']}: the study reads the validation split, but the domain(s) {off} are prepared "
-                          "without one (validation.fraction=0). Fix: data.validation.fraction=0.1 (the default).")
+        raise ConfigError(
+            f"{spec['path']}: the study reads the validation split, but the domain(s) {off} are prepared "
+            "without one (validation.fraction=0). Fix: data.validation.fraction=0.1 (the default)."
+        )
 
 
 def _refuse_test_objective(spec) -> None:
@@ -505,14 +576,19 @@ def _refuse_test_objective(spec) -> None:
         f"{spec['path']}: objectives {bad} are test-set figures: ranking (and pruning) trials on them tunes the "
         "settings on the test sets, and the best trial's test figures then overstate what the settings do on "
         f"new data. Fix: use {[f'val.{o}' for o in bad]} (the validation split, held-out places of each "
-        f"training region). To rank on test figures anyway, pass {TUNE_ON_TEST_FLAG}; the study records it.")
+        f"training region). To rank on test figures anyway, pass {TUNE_ON_TEST_FLAG}; the study records it."
+    )
 
 
 def _record_test_tuning(spec, study) -> None:
     """Say loudly that the study ranks on test figures, and record it in the study."""
-    print(f"[kdfplus-sweep] WARNING: {TUNE_ON_TEST_FLAG}: this study ranks trials on the TEST sets "
-          f"({tunes_on_test(spec)}); its best trials' test figures are not an unbiased estimate. Recorded in the "
-          "study as user attribute 'tuned_on_test_sets'.", file=sys.stderr, flush=True)
+    print(
+        f"[kdfplus-sweep] WARNING: {TUNE_ON_TEST_FLAG}: this study ranks trials on the TEST sets "
+        f"({tunes_on_test(spec)}); its best trials' test figures are not an unbiased estimate. Recorded in the "
+        "study as user attribute 'tuned_on_test_sets'.",
+        file=sys.stderr,
+        flush=True,
+    )
     study.set_user_attr("tuned_on_test_sets", True)
 
 
@@ -522,8 +598,12 @@ def _tell(study, trial, outcome: str, values=None, state=None) -> bool:
     reap fails a trial whose heartbeat went stale (a slow shared file system, a suspended job) although its
     worker is alive. Optuna then refuses a second tell, which would kill this worker."""
     if study._storage.get_trial(trial._trial_id).state.is_finished():
-        print(f"[kdfplus-sweep] trial {trial.number} had been reaped meanwhile (its heartbeat was older than reap's "
-              f"--grace): {outcome} is not recorded; its params were re-enqueued. Going on.", file=sys.stderr, flush=True)
+        print(
+            f"[kdfplus-sweep] trial {trial.number} had been reaped meanwhile (its heartbeat was older than reap's "
+            f"--grace): {outcome} is not recorded; its params were re-enqueued. Going on.",
+            file=sys.stderr,
+            flush=True,
+        )
         return False
     study.tell(trial.number, values, state=state, skip_if_finished=True)  # reap may still come in between
     return True
@@ -537,7 +617,9 @@ def _own_trial(study, record: Path):
     if not record.exists():
         return None
     rec = json.loads(record.read_text())
-    frozen = study._storage.get_trial(study._storage.get_trial_id_from_study_id_trial_number(study._study_id, rec["number"]))
+    frozen = study._storage.get_trial(
+        study._storage.get_trial_id_from_study_id_trial_number(study._study_id, rec["number"])
+    )
     record.unlink()  # finished elsewhere or reaped: ask again (reaped params were re-enqueued)
     if frozen.state != TrialState.RUNNING:
         return None
@@ -558,8 +640,16 @@ def _budget_spent(study, n_trials: int) -> bool:
     return sum(t.state != TrialState.WAITING and t.number not in reaped for t in trials) >= n_trials
 
 
-def worker(spec, storage, root: Path, overrides: list[str], n_trials: int, max_trials: int | None = None,
-           max_failures: int = 3, tune_on_test: bool = False) -> int:
+def worker(
+    spec,
+    storage,
+    root: Path,
+    overrides: list[str],
+    n_trials: int,
+    max_trials: int | None = None,
+    max_failures: int = 3,
+    tune_on_test: bool = False,
+) -> int:
     """Ask → run → tell until the study holds ``n_trials`` trials; returns how many this worker ran.
 
     A spec whose objective is a test figure is refused unless ``tune_on_test`` (``--tune-on-test-sets``)."""
@@ -601,14 +691,18 @@ def worker(spec, storage, root: Path, overrides: list[str], n_trials: int, max_t
         except Exception as exc:  # a crash or NaN fails this trial; the study goes on
             failures, last = failures + 1, exc
             _tell(study, trial, "its failure", state=TrialState.FAIL)
-            print(f"[kdfplus-sweep] trial {trial.number} failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+            print(
+                f"[kdfplus-sweep] trial {trial.number} failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True
+            )
         record.unlink(missing_ok=True)
         ran += 1
         if failures >= max_failures:
-            raise KdfError(f"{failures} trials in a row failed (--max-failures {max_failures}), the last with "
-                           f"{type(last).__name__}: {last}. This worker stopped so failures do not eat the budget; "
-                           f"the study's journal {_storage_label(storage)} still holds the failed trials. Fix the cause "
-                           "(the trials' run folders and the log above), then start the worker again.")
+            raise KdfError(
+                f"{failures} trials in a row failed (--max-failures {max_failures}), the last with "
+                f"{type(last).__name__}: {last}. This worker stopped so failures do not eat the budget; "
+                f"the study's journal {_storage_label(storage)} still holds the failed trials. Fix the cause "
+                "(the trials' run folders and the log above), then start the worker again."
+            )
     return ran
 
 
@@ -621,8 +715,10 @@ def reap(spec, storage, root: Path, grace: float) -> list[int]:
     beats = root / "heartbeats"
     if running and not beats.is_dir():
         # Without heartbeats every trial would look as old as its start: a wrong --root would reap live trials.
-        raise ConfigError(f"{beats} does not exist, yet the study has {len(running)} RUNNING trial(s): {root} is not "
-                          "this sweep's folder. Fix: pass the sweep's --root, the one its workers were started with.")
+        raise ConfigError(
+            f"{beats} does not exist, yet the study has {len(running)} RUNNING trial(s): {root} is not "
+            "this sweep's folder. Fix: pass the sweep's --root, the one its workers were started with."
+        )
     reaped = []
     now = time.time()
     for t in running:
@@ -651,15 +747,19 @@ def summary(spec, storage, root: Path, storage_arg: str | None) -> dict[str, Any
     print(f"study {spec['study_name']}: " + ", ".join(f"{k.lower()}={v}" for k, v in counts.items() if v))
     tuned_on_test = bool(study.user_attrs.get("tuned_on_test_sets"))
     if tuned_on_test:
-        print(f"  WARNING: this study ranked its trials on the test sets ({TUNE_ON_TEST_FLAG} was given): the test "
-              "figures below are not an unbiased estimate.")
+        print(
+            f"  WARNING: this study ranked its trials on the test sets ({TUNE_ON_TEST_FLAG} was given): the test "
+            "figures below are not an unbiased estimate."
+        )
     out: dict[str, Any] = {"counts": counts, "best": [], "tuned_on_test_sets": tuned_on_test}
     for t in study.best_trials if complete else []:
         test = _test_figures(t.user_attrs.get("run_dir"))
         print(f"  trial {t.number}: {dict(zip(spec['objectives'], t.values))}  params {t.params}")
         if test is not None:
-            print("    its test figures (read from its results.json, not used for ranking): " +
-                  ", ".join(f"{k}={'n/a' if v is None else f'{v:.2f}'}" for k, v in test.items()))
+            print(
+                "    its test figures (read from its results.json, not used for ranking): "
+                + ", ".join(f"{k}={'n/a' if v is None else f'{v:.2f}'}" for k, v in test.items())
+            )
         out["best"].append({"number": t.number, "values": t.values, "params": t.params, "test": test})
     plots = root / "plots"
     plots.mkdir(parents=True, exist_ok=True)
@@ -696,19 +796,26 @@ def _test_figures(run_dir: str | None) -> dict[str, float | None] | None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="kdfplus-sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="kdfplus-sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("command", choices=["worker", "reap", "summary"])
     ap.add_argument("study", help="a sweeps/<name>.yaml name or a path to one")
     ap.add_argument("--storage", help="RDB URL or journal file path (default: <root>/<study>.journal)")
     ap.add_argument("--root", help="sweep folder (default: outputs/sweeps/<study>)")
     ap.add_argument("--n-trials", type=int, help="stop asking once the study holds this many trials")
     ap.add_argument("--max-trials", type=int, help="this worker runs at most this many trials")
-    ap.add_argument("--max-failures", type=int, default=3,
-                    help="worker: stop after this many trials in a row failed (default 3)")
+    ap.add_argument(
+        "--max-failures", type=int, default=3, help="worker: stop after this many trials in a row failed (default 3)"
+    )
     ap.add_argument("--grace", type=float, default=900.0, help="reap: heartbeat age in seconds (default 900)")
-    ap.add_argument(TUNE_ON_TEST_FLAG, dest="tune_on_test", action="store_true",
-                    help="worker: allow objectives that are test-set figures (mean_recall_at_1, forgetting, ...). "
-                         "This tunes the settings on the test sets; the study records that it was given")
+    ap.add_argument(
+        TUNE_ON_TEST_FLAG,
+        dest="tune_on_test",
+        action="store_true",
+        help="worker: allow objectives that are test-set figures (mean_recall_at_1, forgetting, ...). "
+        "This tunes the settings on the test sets; the study records that it was given",
+    )
     args, overrides = ap.parse_known_args(argv)
     os.environ.setdefault("WANDB_MODE", "offline")
     try:
@@ -719,8 +826,16 @@ def main(argv: list[str] | None = None) -> None:
         if args.command == "worker":
             # SLURM's warning signal between trials (ask, tell) requeues the job too (kdfplus_pl/requeue.py).
             with requeue_on_warning():
-                worker(spec, storage, root, overrides, args.n_trials or spec.get("n_trials", 20), args.max_trials,
-                       args.max_failures, args.tune_on_test)
+                worker(
+                    spec,
+                    storage,
+                    root,
+                    overrides,
+                    args.n_trials or spec.get("n_trials", 20),
+                    args.max_trials,
+                    args.max_failures,
+                    args.tune_on_test,
+                )
         elif args.command == "reap":
             print(f"reaped trials: {reap(spec, storage, root, args.grace)}")
         else:

@@ -84,6 +84,9 @@ def pytest_sessionfinish(session, exitstatus):
     """Fail the run when real-sample tests were skipped although ../shared/data is present."""
     skipped = skipped_real_samples(_reports, SHARED.is_dir())
     if skipped and session.exitstatus == 0:
-        print(f"\nERROR: {len(skipped)} real-sample test(s) skipped although {SHARED} exists: "
-              + ", ".join(skipped[:5]) + ". Fix the path or the sample files; CI must run them.")
+        print(
+            f"\nERROR: {len(skipped)} real-sample test(s) skipped although {SHARED} exists: "
+            + ", ".join(skipped[:5])
+            + ". Fix the path or the sample files; CI must run them."
+        )
         session.exitstatus = 1

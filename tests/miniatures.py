@@ -15,8 +15,15 @@ import numpy as np
 T0_NS = 1_567_000_000_000_000_000  # MulRan-like nanosecond timestamps
 
 
-def write_pnv_run(run_dir: Path, folder: str, csv_name: str, positions: np.ndarray, points: int, seed: int,
-                  t0: int = 1_400_000_000_000_000) -> list[str]:
+def write_pnv_run(
+    run_dir: Path,
+    folder: str,
+    csv_name: str,
+    positions: np.ndarray,
+    points: int,
+    seed: int,
+    t0: int = 1_400_000_000_000_000,
+) -> list[str]:
     """One run's submaps (float64 x, y, z in [-1, 1]) and its timestamp,northing,easting CSV."""
     (run_dir / folder).mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
@@ -36,21 +43,38 @@ def pnv_route(n: int, offset: float, origin=(5_735_000.0, 620_000.0), step: floa
     return np.column_stack([np.full(n, origin[0] + offset), origin[1] + step * np.arange(n)])
 
 
-def write_pnv_benchmark(root: Path, runs: int = 3, places: int = 12, points: int = 64,
-                        layout: str = "oxford") -> dict:
+def write_pnv_benchmark(root: Path, runs: int = 3, places: int = 12, points: int = 64, layout: str = "oxford") -> dict:
     """A PointNetVLAD-format folder of ``runs`` runs driving one route; returns its settings.
 
     ``oxford``: pointcloud_20m_10overlap / pointcloud_20m with locations CSVs; ``inhouse``: the
     25 m folders and centroid CSVs, runs named business_run1.., residential_run1...
     """
-    names = {"oxford": ("pointcloud_20m_10overlap", "pointcloud_locations_20m_10overlap.csv",
-                        "pointcloud_20m", "pointcloud_locations_20m.csv"),
-             "inhouse": ("pointcloud_25m_10", "pointcloud_centroids_10.csv",
-                         "pointcloud_25m_25", "pointcloud_centroids_25.csv")}[layout]
-    run_names = ([f"2014-05-{12 + r:02d}-13-59-30" for r in range(runs)] if layout == "oxford" else
-                 [f"{region}_run{r + 1}" for region in ("business", "residential", "university") for r in range(runs)])
-    info = {"runs": run_names, "train_folder": names[0], "train_csv": names[1], "test_folder": names[2],
-            "test_csv": names[3]}
+    names = {
+        "oxford": (
+            "pointcloud_20m_10overlap",
+            "pointcloud_locations_20m_10overlap.csv",
+            "pointcloud_20m",
+            "pointcloud_locations_20m.csv",
+        ),
+        "inhouse": (
+            "pointcloud_25m_10",
+            "pointcloud_centroids_10.csv",
+            "pointcloud_25m_25",
+            "pointcloud_centroids_25.csv",
+        ),
+    }[layout]
+    run_names = (
+        [f"2014-05-{12 + r:02d}-13-59-30" for r in range(runs)]
+        if layout == "oxford"
+        else [f"{region}_run{r + 1}" for region in ("business", "residential", "university") for r in range(runs)]
+    )
+    info = {
+        "runs": run_names,
+        "train_folder": names[0],
+        "train_csv": names[1],
+        "test_folder": names[2],
+        "test_csv": names[3],
+    }
     for k, run in enumerate(run_names):
         rng = np.random.default_rng(k)
         pos = pnv_route(places, offset=rng.normal(0, 1.0)) + rng.normal(0, 0.5, (places, 2))
@@ -65,14 +89,15 @@ def write_pnv_benchmark(root: Path, runs: int = 3, places: int = 12, points: int
 def toy_scan(rng: np.random.Generator, n_ground: int = 1500, n_wall: int = 1500) -> np.ndarray:
     """A LiDAR-like scan in metres: a ground plane plus a few walls and a pole, with intensity."""
     ang = rng.uniform(0, 2 * math.pi, n_ground)
-    r = np.sqrt(rng.uniform(1, 30 ** 2, n_ground))
+    r = np.sqrt(rng.uniform(1, 30**2, n_ground))
     ground = np.column_stack([r * np.cos(ang), r * np.sin(ang), rng.normal(-1.8, 0.02, n_ground)])
     walls = []
     for _ in range(4):
         c, length, yaw = rng.uniform(-15, 15, 2), rng.uniform(4, 12), rng.uniform(0, math.pi)
         s = rng.uniform(-length / 2, length / 2, n_wall // 4)
-        walls.append(np.column_stack([c[0] + s * math.cos(yaw), c[1] + s * math.sin(yaw),
-                                      rng.uniform(-1.8, 3.0, n_wall // 4)]))
+        walls.append(
+            np.column_stack([c[0] + s * math.cos(yaw), c[1] + s * math.sin(yaw), rng.uniform(-1.8, 3.0, n_wall // 4)])
+        )
     pts = np.concatenate([ground, *walls])
     return np.column_stack([pts, rng.uniform(0, 255, len(pts))]).astype("<f4")
 
@@ -90,8 +115,15 @@ def pose_rows(pos: np.ndarray) -> np.ndarray:
     return rows
 
 
-def write_mulran(root: Path, env: str = "DCC", sequences=("01", "02", "03"), frames: int = 40,
-                 period_s: float = 5.0, layout: str = "official", seed: int = 0) -> dict[str, np.ndarray]:
+def write_mulran(
+    root: Path,
+    env: str = "DCC",
+    sequences=("01", "02", "03"),
+    frames: int = 40,
+    period_s: float = 5.0,
+    layout: str = "official",
+    seed: int = 0,
+) -> dict[str, np.ndarray]:
     """MulRan sequences of ``frames`` scans, ``period_s`` apart, driving a loop twice (revisits after 90 s).
 
     official: <root>/<env><seq>/Ouster/<ns>.bin + global_pose.csv (poses 5 ms off the scan times,
@@ -138,6 +170,8 @@ def write_kitti(root: Path, sequences=("00", "05"), frames: int = 40, seed: int 
         rows[:, 3], rows[:, 7], rows[:, 11] = pos[:, 0], rng.normal(0, 0.1, frames), pos[:, 1]  # y is height
         (root / "poses" / f"{seq}.txt").write_text("\n".join(" ".join(f"{v:.6e}" for v in r) for r in rows) + "\n")
         if times:
-            (root / "sequences" / seq / "times.txt").write_text("\n".join(f"{5.0 * i:.6e}" for i in range(frames)) + "\n")
+            (root / "sequences" / seq / "times.txt").write_text(
+                "\n".join(f"{5.0 * i:.6e}" for i in range(frames)) + "\n"
+            )
         out[seq] = pos
     return out

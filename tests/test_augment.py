@@ -17,7 +17,7 @@ def test_shape_and_point_count_preserved_and_removed_points_at_origin():
     x = torch.rand(8, 512, 3) * 2 - 1 + 3.0  # away from the origin so removed points are identifiable
     y = augment_batch(x, _gen(0))
     assert y.shape == x.shape
-    at_origin = (y.norm(dim=-1) < 1e-6)
+    at_origin = y.norm(dim=-1) < 1e-6
     assert at_origin.any()  # random point / block removal
     assert at_origin.float().mean() < 0.5
 

@@ -132,8 +132,13 @@ def test_the_torch_engine_matches_spconv_on_a_whole_forward(name):
 @pytest.mark.parametrize("backbone", ["minkloc3d", "casspr"])
 def test_kdf_plus_tiny_protocol_on_each_backbone(backbone, compose_cfg, tiny_stores, tmp_path):
     summary = run(
-        compose_cfg(f"output.root={tmp_path}", f"backbone={backbone}", "method=kdf_plus", "method.memory.num_pairs=16",
-                    "eval.untrained=false")
+        compose_cfg(
+            f"output.root={tmp_path}",
+            f"backbone={backbone}",
+            "method=kdf_plus",
+            "method.memory.num_pairs=16",
+            "eval.untrained=false",
+        )
     )
     res = json.loads((Path(summary["run_dir"]) / "results.json").read_text())
     assert res["backbone"] == backbone and res["method"] == "kdf_plus"
@@ -200,8 +205,11 @@ def test_casspr_weighted_neighbour_sum_matches_the_autograd_loop_and_gradcheck()
     v = torch.randn(n, h, d, dtype=torch.float64, generator=g, requires_grad=True)
     w = torch.randn(n, k, h, dtype=torch.float64, generator=g, requires_grad=True)
     # As a kernel map: per offset each output voxel at most once; an input may feed several outputs.
-    pairs = [(0, torch.tensor([0, 1, 2]), torch.tensor([0, 1, 2])), (1, torch.tensor([3, 3]), torch.tensor([4, 5])),
-             (3, torch.tensor([5, 0, 2]), torch.tensor([1, 3, 0]))]
+    pairs = [
+        (0, torch.tensor([0, 1, 2]), torch.tensor([0, 1, 2])),
+        (1, torch.tensor([3, 3]), torch.tensor([4, 5])),
+        (3, torch.tensor([5, 0, 2]), torch.tensor([1, 3, 0])),
+    ]
     up = torch.randn(n, h, d, dtype=torch.float64, generator=g)
     (weighted_neighbour_sum(v, w, pairs) * up).sum().backward()
     got = v.grad.clone(), w.grad.clone()
@@ -212,5 +220,6 @@ def test_casspr_weighted_neighbour_sum_matches_the_autograd_loop_and_gradcheck()
     (ref * up).sum().backward()
     assert torch.allclose(weighted_neighbour_sum(v, w, pairs), ref)
     assert torch.allclose(got[0], v.grad) and torch.allclose(got[1], w.grad)
-    assert torch.autograd.gradcheck(lambda a, b: weighted_neighbour_sum(a, b, pairs), (v.detach().requires_grad_(),
-                                                                                      w.detach().requires_grad_()))
+    assert torch.autograd.gradcheck(
+        lambda a, b: weighted_neighbour_sum(a, b, pairs), (v.detach().requires_grad_(), w.detach().requires_grad_())
+    )

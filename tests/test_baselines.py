@@ -68,6 +68,7 @@ def test_lwf_part_weights_and_waits_for_a_teacher():
 # ----------------------------------------------------------------------------------- structure
 def _structure_loop(new, old, margin=2e-4):
     """Every ordered triple (i, j, k) in plain Python: InCloud's formula entry by entry."""
+
     def unit(e, i, j):
         v = [a - b for a, b in zip(e[j], e[i])]
         n = max(math.sqrt(sum(x * x for x in v)), 1e-12)
@@ -89,6 +90,7 @@ def _structure_loop(new, old, margin=2e-4):
 
 def _structure_one_shot(new, old, margin=2e-4):
     """The unchunked B×B×B computation, as InCloud writes it."""
+
     def angles(e):
         u = F.normalize(e.unsqueeze(0) - e.unsqueeze(1), p=2, dim=2)
         return torch.bmm(u, u.transpose(1, 2)).view(-1)
@@ -139,8 +141,10 @@ def test_relaxation_decay_first_and_last_epoch():
     assert relaxation_factor(29, E) > 0.5 > relaxation_factor(30, E)  # halfway between the two middle epochs
     assert all(relaxation_factor(e, E) == pytest.approx(float(w[e]), rel=1e-9) for e in range(E))
     part = StructureAwareDistillation(weight=110.0)
+
     def fake(e):
         return SimpleNamespace(current_epoch=e, trainer=SimpleNamespace(max_epochs=E))
+
     assert part.current_weight(fake(0)) == pytest.approx(110 * 0.993307, rel=1e-5)
     assert part.current_weight(fake(E - 1)) == pytest.approx(110 * 0.006693, rel=1e-4)
     assert StructureAwareDistillation(weight=110.0, adjust_weight=False).current_weight(fake(E - 1)) == 110.0
@@ -239,7 +243,9 @@ def test_ewc_state_round_trips(tmp_path):
 def test_ewc_fisher_on_old_and_new_use_the_domain_data(compose_cfg, tiny_stores, fisher_on):
     from kdfplus_pl.protocol import build_module
 
-    module = build_module(compose_cfg("method=ewc", f"method.distill.fisher_on={fisher_on}", "method.distill.fisher_max_batches=2"))
+    module = build_module(
+        compose_cfg("method=ewc", f"method.distill.fisher_on={fisher_on}", "method.distill.fisher_max_batches=2")
+    )
     part = module.parts[0]
     assert isinstance(part, EWC) and not module.method.needs_teacher
     dm = DomainDataModule(tiny_stores[0], 0, batch_start=16)

@@ -31,8 +31,10 @@ def _unit(seed, b=5, d=4, dtype=torch.float64):
 # ------------------------------------------------------------------------------ CCL distribution KD
 def _distribution_loop(z, z_old, T=0.1):
     zn, zo = z.tolist(), z_old.tolist()
+
     def dot(a, b):
         return sum(x * y for x, y in zip(a, b))
+
     total = 0.0
     for i in range(len(zn)):
         # The diagonal is multiplied by 0: logit 0, still in the softmax.
@@ -53,8 +55,11 @@ def test_distribution_kd_zero_equal_positive_different_and_loop():
     assert distribution_kd(z, z_old).item() == pytest.approx(_distribution_loop(z, z_old), rel=1e-10)
     # Masking with −inf instead (not CCL) gives another value: the multiplied mask matters.
     eye = torch.eye(len(z), dtype=torch.bool)
-    alt = F.kl_div(F.log_softmax((z @ z.T / 0.1).masked_fill(eye, -1e9), 1),
-                   F.softmax((z_old @ z_old.T / 0.1).masked_fill(eye, -1e9), 1), reduction="batchmean")
+    alt = F.kl_div(
+        F.log_softmax((z @ z.T / 0.1).masked_fill(eye, -1e9), 1),
+        F.softmax((z_old @ z_old.T / 0.1).masked_fill(eye, -1e9), 1),
+        reduction="batchmean",
+    )
     assert abs(alt.item() - distribution_kd(z, z_old).item()) > 1e-6
 
 
@@ -100,8 +105,11 @@ def test_info_nce_mean_over_positives_equals_a_loop():
     assert got == pytest.approx(_info_nce_loop(u, v, pos, neg), rel=1e-9)
     # The sum over positives would differ where an anchor has 2 positives.
     s = u @ v.T / 0.07
-    sum_pos = -(torch.logsumexp(s.masked_fill(~pos, -1e9), 1)
-                - torch.logsumexp(s.masked_fill(~(pos | neg), -1e9), 1)).mean().item()
+    sum_pos = (
+        -(torch.logsumexp(s.masked_fill(~pos, -1e9), 1) - torch.logsumexp(s.masked_fill(~(pos | neg), -1e9), 1))
+        .mean()
+        .item()
+    )
     assert abs(sum_pos - got) > 1e-6
 
 
@@ -114,8 +122,14 @@ def test_uncertainty_weighting_hand_computed():
     part.build_modules(8)
     with torch.no_grad():
         part.sigma.sigma.fill_(2.0)
-    terms = {"pr": torch.tensor(0.3), "tri_memory": torch.tensor(0.5), "mi_cp": torch.tensor(0.2),
-             "mi_seen": torch.tensor(0.5), "mi_new": torch.tensor(1.0), "rehearsal": torch.tensor(0.1)}
+    terms = {
+        "pr": torch.tensor(0.3),
+        "tri_memory": torch.tensor(0.5),
+        "mi_cp": torch.tensor(0.2),
+        "mi_seen": torch.tensor(0.5),
+        "mi_new": torch.tensor(1.0),
+        "rehearsal": torch.tensor(0.1),
+    }
     # L_tri = pr + tri_memory; the rehearsal term is added unweighted.
     assert part.combine(terms).item() == pytest.approx(2.5 / 8 + 4 * math.log(2.0) + 0.1, rel=1e-6)
     first = {"pr": torch.tensor(0.3), "mi_new": torch.tensor(1.0)}  # domain 0: no memory, no log σ of absent terms
@@ -157,7 +171,10 @@ def test_sample_er_batches_individual_memory_clouds(tiny_stores):
 def test_pairs_er_mix_is_the_er_sampler(tiny_stores):
     buf = _memory_for(tiny_stores, pairs=8)
     mem = MemoryDataset(tiny_stores, buf)
-    dms = [DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0, memory=mem, replay=r) for r in ("er", "pairs_er_mix")]
+    dms = [
+        DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0, memory=mem, replay=r)
+        for r in ("er", "pairs_er_mix")
+    ]
     er, pm = ([b[0] if isinstance(b, tuple) else b for b in dm.train_dataloader()] for dm in dms)
     assert len(er) == len(pm) and all(torch.equal(a["mem"]["index"], b["mem"]["index"]) for a, b in zip(er, pm))
     idx = pm[0]["mem"]["index"]
@@ -174,15 +191,23 @@ def test_projector_and_sigma_are_trained_and_saved(compose_cfg, tiny_stores):
     assert {id(p) for p in part.projector.parameters()} <= in_opt and id(part.sigma.sigma) in in_opt
     sd = module.state_dict()
     assert any(torch.equal(v, part.sigma.sigma.detach()) and k.endswith("sigma") for k, v in sd.items())
-    assert sum(k.startswith("part_modules.0.") for k in module.student_state_dict()) == len(
-        part.projector.state_dict()) + 1
+    assert (
+        sum(k.startswith("part_modules.0.") for k in module.student_state_dict())
+        == len(part.projector.state_dict()) + 1
+    )
 
     # One step of domain 1: every MICL term is there and σ and the projector receive gradients.
     module.log = lambda *a, **k: None
     module.snapshot_teacher()
     part.on_domain_start(module, 1)
-    dm = DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0, memory=MemoryDataset(tiny_stores, _memory_for(tiny_stores)),
-                          replay="pairs_er_mix")
+    dm = DomainDataModule(
+        tiny_stores[1],
+        1,
+        batch_start=16,
+        seed=0,
+        memory=MemoryDataset(tiny_stores, _memory_for(tiny_stores)),
+        replay="pairs_er_mix",
+    )
     batch = next(iter(dm.train_dataloader()))
     batch = batch[0] if isinstance(batch, tuple) else batch
     seen = {}
@@ -206,6 +231,7 @@ def test_presets_compose(compose_cfg):
 
     def get(n):
         return OmegaConf.to_container(compose_cfg(f"method={n}").method, resolve=True)
+
     ccl, micl, plus = (build_method(get(n)) for n in ("ccl", "micl", "micl_plus"))
     assert [p.part_name for p in ccl.parts] == ["distribution"] and ccl.replay == "sample_er"
     assert ccl.memory_policy.name == "max_replacement" and ccl.sampling == "random" and ccl.pr_on == "current"
@@ -221,8 +247,16 @@ TERMS = {"ccl": ["distribution"], "micl": ["mi_cp", "mi_seen", "tri_memory"], "m
 
 @pytest.mark.parametrize("name", sorted(TERMS))
 def test_preset_runs_the_tiny_protocol(compose_cfg, tiny_stores, tmp_path, name):
-    summary = run(compose_cfg(f"output.root={tmp_path}", f"method={name}", *TINY_MEM, "eval.untrained=false",
-                              "protocol.stop_after=2", "log_every_n_steps=1"))
+    summary = run(
+        compose_cfg(
+            f"output.root={tmp_path}",
+            f"method={name}",
+            *TINY_MEM,
+            "eval.untrained=false",
+            "protocol.stop_after=2",
+            "log_every_n_steps=1",
+        )
+    )
     assert summary["completed_steps"] == 2 and all(r is not None for r in summary["recall_at_1"][1][:2])
     rows = list(csv.DictReader((Path(summary["run_dir"]) / "logs" / "metrics.csv").read_text().splitlines()))
     for term in TERMS[name]:
@@ -248,7 +282,9 @@ def test_separate_forward_normalises_memory_alone_and_keeps_the_batch_order():
     cur, mem = torch.tensor([0, 1, 4, 5]), torch.tensor([2, 3])
     out = module._forward_separately(x, cur, mem, cur)
     a, b = net(x[cur], gem_rows=True), net(x[mem], gem_rows=False)
-    assert torch.allclose(out["embedding"][cur], a["embedding"]) and torch.allclose(out["embedding"][mem], b["embedding"])
+    assert torch.allclose(out["embedding"][cur], a["embedding"]) and torch.allclose(
+        out["embedding"][mem], b["embedding"]
+    )
     assert torch.allclose(out["gem"], a["gem"])
     # In train mode BatchNorm sees each part alone: the current rows differ from those of one joint pass.
     assert not torch.allclose(net(x)["embedding"][cur], a["embedding"], atol=1e-4)

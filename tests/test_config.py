@@ -50,7 +50,10 @@ def test_console_script_prints_one_clear_message(tmp_path):
     env = {**os.environ, "WANDB_MODE": "disabled"}
     proc = subprocess.run(
         [str(exe), "loss.margin=-1", f"output.root={tmp_path}", "data.preset=tiny", f"data.root={tmp_path}/d"],
-        capture_output=True, text=True, env=env, timeout=120,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
     )
     assert proc.returncode == 2
     assert "kdfplus: error: loss.margin=-1" in proc.stderr

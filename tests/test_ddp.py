@@ -20,9 +20,19 @@ from kdfplus_pl.data.sampler import PairBatchSampler
 def test_kdf_plus_protocol_under_two_process_ddp(tiny_stores, data_root, tmp_path):
     run_dir = tmp_path / "run"
     exe = str(Path(sys.executable).with_name("kdfplus-train"))
-    cmd = [exe, *TINY, "method=kdf_plus", "method.memory.num_pairs=16", "trainer.limit_train_batches=null",
-           "trainer.devices=2", "+trainer.strategy=ddp", "data.num_workers=0", f"data.root={data_root}",
-           f"output.run_dir={run_dir}", f"hydra.run.dir={tmp_path}/hydra"]
+    cmd = [
+        exe,
+        *TINY,
+        "method=kdf_plus",
+        "method.memory.num_pairs=16",
+        "trainer.limit_train_batches=null",
+        "trainer.devices=2",
+        "+trainer.strategy=ddp",
+        "data.num_workers=0",
+        f"data.root={data_root}",
+        f"output.run_dir={run_dir}",
+        f"hydra.run.dir={tmp_path}/hydra",
+    ]
     env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "KDFPLUS_FAULT"))}
     env.update(WANDB_MODE="disabled", OMP_NUM_THREADS="1")
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
@@ -32,8 +42,10 @@ def test_kdf_plus_protocol_under_two_process_ddp(tiny_stores, data_root, tmp_pat
     assert all(v is not None for v in res["recall_at_1"][-1])
     # Each rank took its own half of every epoch: one epoch per domain (the tiny trainer), so the
     # optimizer steps are half of each domain's plan of pair batches, rounded down.
-    per_domain = [len(PairBatchSampler(st.positives, 16, seed=0 * 1000 + d).batches_for(0, 16)) // 2
-                  for d, st in enumerate(tiny_stores)]
+    per_domain = [
+        len(PairBatchSampler(st.positives, 16, seed=0 * 1000 + d).batches_for(0, 16)) // 2
+        for d, st in enumerate(tiny_stores)
+    ]
     assert res["train_steps"] == sum(per_domain)
     # Both ranks held the same model at every boundary (rank 0's BatchNorm statistics are broadcast),
     # so both printed the same recall row after every step.

@@ -19,9 +19,19 @@ import pytest
 import torch
 from conftest import TINY
 
-RUN = [*TINY, "method=kdf_plus", "method.memory.num_pairs=16", "trainer.max_epochs=2", "trainer.limit_train_batches=4",
-       "protocol.stop_after=2", "eval.untrained=false", "logger=csv", "checkpoint.every_n_train_steps=2",
-       "data.num_workers=0", "log_every_n_steps=1"]
+RUN = [
+    *TINY,
+    "method=kdf_plus",
+    "method.memory.num_pairs=16",
+    "trainer.max_epochs=2",
+    "trainer.limit_train_batches=4",
+    "protocol.stop_after=2",
+    "eval.untrained=false",
+    "logger=csv",
+    "checkpoint.every_n_train_steps=2",
+    "data.num_workers=0",
+    "log_every_n_steps=1",
+]
 
 
 def _cmd(data_root, run_dir) -> list[str]:
@@ -69,8 +79,9 @@ def reference(tiny_stores, data_root, tmp_path_factory):
 @pytest.mark.parametrize("fault", ["train_step:5", "evaluate:2", "memory_update:1", "checkpoint_write:4"])
 def test_sigkill_then_rerun_ends_bit_identical(reference, data_root, tmp_path, fault):
     run_dir = tmp_path / "run"
-    first = subprocess.run(_cmd(data_root, run_dir), env=_env(KDFPLUS_FAULT=fault), capture_output=True, text=True,
-                           timeout=600)
+    first = subprocess.run(
+        _cmd(data_root, run_dir), env=_env(KDFPLUS_FAULT=fault), capture_output=True, text=True, timeout=600
+    )
     assert first.returncode == -9, f"not killed at {fault}: " + first.stderr[-2000:]
     assert not (run_dir / "results.json").exists()
     second = subprocess.run(_cmd(data_root, run_dir), env=_env(), capture_output=True, text=True, timeout=600)
@@ -93,8 +104,14 @@ def test_sigkill_during_preparation_resumes_the_store(tiny_stores, compose_cfg, 
     first = subprocess.run(cmd, env=_env(KDFPLUS_FAULT="prepare_chunk:7"), capture_output=True, text=True, timeout=600)
     assert first.returncode == -9
     partial = list(fresh.glob("*.partial"))
-    assert partial and not [p for p in fresh.iterdir() if p.is_dir() and not p.name.endswith((".partial", ".tmp"))
-                            and (p / "manifest.json").exists() and p.name.startswith(partial[0].name[:8])]
+    assert partial and not [
+        p
+        for p in fresh.iterdir()
+        if p.is_dir()
+        and not p.name.endswith((".partial", ".tmp"))
+        and (p / "manifest.json").exists()
+        and p.name.startswith(partial[0].name[:8])
+    ]
     second = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
     assert second.returncode == 0, second.stderr[-2000:]
     names = [d["name"] for d in domain_configs(compose_cfg())]
@@ -107,8 +124,9 @@ def test_sigkill_during_preparation_resumes_the_store(tiny_stores, compose_cfg, 
 
 def test_killed_then_checkpoint_corrupted_resumes_from_the_previous_one(reference, data_root, tmp_path):
     run_dir = tmp_path / "run"
-    first = subprocess.run(_cmd(data_root, run_dir), env=_env(KDFPLUS_FAULT="train_step:7"), capture_output=True,
-                           text=True, timeout=600)
+    first = subprocess.run(
+        _cmd(data_root, run_dir), env=_env(KDFPLUS_FAULT="train_step:7"), capture_output=True, text=True, timeout=600
+    )
     assert first.returncode == -9
     (last,) = run_dir.glob("domains/*/last.ckpt")
     assert last.with_name("last.ckpt.prev").exists()

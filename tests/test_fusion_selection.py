@@ -41,25 +41,39 @@ def _kd_and_grad(module, batch):
     part.loss = loss
     params = [p for p in module.backbone.parameters() if p.requires_grad]
     grads = torch.autograd.grad(terms["kd"], params, allow_unused=True)
-    return float(terms["kd"].detach()), float(torch.sqrt(sum((g ** 2).sum() for g in grads if g is not None)))
+    return float(terms["kd"].detach()), float(torch.sqrt(sum((g**2).sum() for g in grads if g is not None)))
 
 
 @pytest.mark.parametrize("replay, forward", [("mix", "joint"), ("er", "joint"), ("er", "separate")])
 def test_distillation_from_an_identical_teacher_is_zero_when_it_normalises_as_the_student(
-        compose_cfg, tiny_stores, replay, forward):
+    compose_cfg, tiny_stores, replay, forward
+):
     """With BatchNorm in eval mode the teacher differs from its own copy in train mode: the ranking KD of a
     teacher identical to the student is far from zero (a gradient from normalisation, not from forgetting).
     teacher_norm=batch normalises the teacher's sub-batches as the student's are: zero loss, zero gradient."""
     results = {}
     for norm in ("running", "batch"):
-        cfg = compose_cfg("method=kdf", "method.memory.num_pairs=16", "method.fusion.enabled=false", "method.pr_on=current",
-                          f"method.replay={replay}", f"+method.teacher_norm={norm}", f"+method.memory_forward={forward}")
+        cfg = compose_cfg(
+            "method=kdf",
+            "method.memory.num_pairs=16",
+            "method.fusion.enabled=false",
+            "method.pr_on=current",
+            f"method.replay={replay}",
+            f"+method.teacher_norm={norm}",
+            f"+method.memory_forward={forward}",
+        )
         L.seed_everything(0, verbose=False)
         module = build_module(cfg)
         module.log = lambda *a, **k: None  # no trainer attached
         module.snapshot_teacher()
-        dm = DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0,
-                              memory=MemoryDataset(tiny_stores, _memory(tiny_stores)), replay=replay)
+        dm = DomainDataModule(
+            tiny_stores[1],
+            1,
+            batch_start=16,
+            seed=0,
+            memory=MemoryDataset(tiny_stores, _memory(tiny_stores)),
+            replay=replay,
+        )
         batches = (b[0] if isinstance(b, tuple) else b for b in dm.train_dataloader())  # ER: (batch, idx, loader)
         batch = next(b for b in batches if b.get("mem", b)["is_memory"].sum() >= 4)
         module.train()
@@ -139,8 +153,11 @@ def test_the_selection_score_weights_each_domain_equally_and_skips_unscorable_on
 
     by_domain = {0: 50.0, 1: 70.0, 2: float("nan")}  # domain 2: no query with a true match
     sets = [SelectionSet(d, tiny_stores[d], tiny_stores[d].split("val")) for d in by_domain]
-    monkeypatch.setattr(evaluation, "evaluate_domain",
-                        lambda module, store, *a, **k: {"recall_at_1": by_domain[tiny_stores.index(store)]})
+    monkeypatch.setattr(
+        evaluation,
+        "evaluate_domain",
+        lambda module, store, *a, **k: {"recall_at_1": by_domain[tiny_stores.index(store)]},
+    )
     mean, per = selection_score(None, sets, 64)
     assert mean == pytest.approx(60.0) and per[0] == 50.0 and np.isnan(per[2])
 
@@ -156,15 +173,29 @@ def test_a_fixed_alpha_and_no_fusion_stay_options_and_bad_values_fail(compose_cf
 
 
 def test_auto_alpha_needs_the_validation_split(compose_cfg, tiny_stores, tmp_path):
-    cfg = compose_cfg(f"output.root={tmp_path}", "method=kdf", "method.memory.num_pairs=16", "method.fusion.alpha=auto",
-                      "data.validation.fraction=0", "protocol.stop_after=2")
+    cfg = compose_cfg(
+        f"output.root={tmp_path}",
+        "method=kdf",
+        "method.memory.num_pairs=16",
+        "method.fusion.alpha=auto",
+        "data.validation.fraction=0",
+        "protocol.stop_after=2",
+    )
     with pytest.raises(ConfigError, match=r"validation split.*method\.fusion\.alpha=0\.5"):
         run(cfg)
 
 
 # --------------------------------------------------------------------------- resume
-AUTO = [*TINY, "method=kdf_plus", "method.memory.num_pairs=16", "method.fusion.alpha=auto", "protocol.stop_after=3",
-        "eval.untrained=false", "logger=none", "data.num_workers=0"]
+AUTO = [
+    *TINY,
+    "method=kdf_plus",
+    "method.memory.num_pairs=16",
+    "method.fusion.alpha=auto",
+    "protocol.stop_after=3",
+    "eval.untrained=false",
+    "logger=none",
+    "data.num_workers=0",
+]
 
 
 def _train(data_root, run_dir, fault=None):
@@ -173,9 +204,14 @@ def _train(data_root, run_dir, fault=None):
     env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "KDFPLUS_FAULT"))}
     env.update(WANDB_MODE="disabled", OMP_NUM_THREADS="1", **({"KDFPLUS_FAULT": fault} if fault else {}))
     exe = str(Path(sys.executable).with_name("kdfplus-train"))
-    return subprocess.run([exe, *AUTO, f"data.root={data_root}", f"output.run_dir={run_dir}",
-                           f"hydra.run.dir={run_dir}/hydra"], env=env, capture_output=True, text=True, timeout=600,
-                          check=False)
+    return subprocess.run(
+        [exe, *AUTO, f"data.root={data_root}", f"output.run_dir={run_dir}", f"hydra.run.dir={run_dir}/hydra"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
 
 
 def test_a_kill_during_the_alpha_search_resumes_to_the_same_alpha_and_numbers(tiny_stores, data_root, tmp_path):

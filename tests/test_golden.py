@@ -60,10 +60,18 @@ def test_recall_matrices_are_the_recorded_ones(method, backbone, compose_cfg, ti
     key = f"{method}/{backbone}"
     recorded = _recorded()
     if not UPDATE and recorded["platform"] != _platform():
-        pytest.skip(f"golden matrices were recorded on {recorded['platform']}, this is {_platform()}: "
-                    f"rewrite them here with KDFPLUS_UPDATE_GOLDEN=1 to compare")
-    overrides = [f"output.root={tmp_path}", f"backbone={backbone}", f"method={method}", "seed=0",
-                 "eval.untrained=false", f"protocol.stop_after={BACKBONES[backbone]}"]
+        pytest.skip(
+            f"golden matrices were recorded on {recorded['platform']}, this is {_platform()}: "
+            f"rewrite them here with KDFPLUS_UPDATE_GOLDEN=1 to compare"
+        )
+    overrides = [
+        f"output.root={tmp_path}",
+        f"backbone={backbone}",
+        f"method={method}",
+        "seed=0",
+        "eval.untrained=false",
+        f"protocol.stop_after={BACKBONES[backbone]}",
+    ]
     if compose_cfg(*overrides).method.get("memory"):  # the tiny domains hold too few clouds for 256 pairs
         overrides.append("method.memory.num_pairs=16")
     summary = run(compose_cfg(*overrides))

@@ -20,8 +20,9 @@ runpy.run_path(%r, run_name='__main__')
 
 def test_gpu_check_runs_without_hydra_optuna_or_wandb():
     script = ROOT / "benchmarks" / "gpu_check.py"
-    proc = subprocess.run([sys.executable, "-c", BLOCK % str(script)], capture_output=True, text=True, cwd=ROOT,
-                          timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", BLOCK % str(script)], capture_output=True, text=True, cwd=ROOT, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout
     # The reference runs on one thread, the check on all of them: GEMM blocking may then round differently
@@ -50,8 +51,15 @@ def test_gpu_check_variants_are_fp32_then_each_mixed_precision_then_one_compiled
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     v = mod.kdf_variants(SimpleNamespace(precisions="32-true,bf16-mixed,16-mixed", no_compile=False))
-    assert v == [("fp32", "32-true", False), ("bf16-mixed", "bf16-mixed", False), ("16-mixed", "16-mixed", False),
-                 ("16-mixed + compile (dense parts)", "16-mixed", True)]
+    assert v == [
+        ("fp32", "32-true", False),
+        ("bf16-mixed", "bf16-mixed", False),
+        ("16-mixed", "16-mixed", False),
+        ("16-mixed + compile (dense parts)", "16-mixed", True),
+    ]
     assert mod.kdf_variants(SimpleNamespace(precisions="bf16-mixed", no_compile=True))[-1] == (
-        "bf16-mixed", "bf16-mixed", False)
+        "bf16-mixed",
+        "bf16-mixed",
+        False,
+    )
     assert mod.kdf_variants(SimpleNamespace(precisions="32-true", no_compile=False)) == [("fp32", "32-true", False)]

@@ -1,4 +1,3 @@
-
 import pytest
 import torch
 
@@ -19,8 +18,10 @@ def _random_case(seed, b=10, d=4):
 def _brute_force(emb, pos, neg, margin):
     """Loop reference: hardest positive = farthest, hardest negative = closest, swap, avg non-zero."""
     b = len(emb)
+
     def d(i, j):
         return float(torch.linalg.norm(emb[i] - emb[j]))
+
     per_sample = [0.0] * b
     triples = []
     for i in range(b):

@@ -55,7 +55,9 @@ def test_buffer_state_round_trip():
     buf, _ = _fill(EqualDomain())
     other = MemoryBuffer(1)
     other.load_state_dict(buf.state_dict())
-    assert other.num_pairs == 256 and np.array_equal(other.anchor, buf.anchor) and np.array_equal(other.domain, buf.domain)
+    assert (
+        other.num_pairs == 256 and np.array_equal(other.anchor, buf.anchor) and np.array_equal(other.domain, buf.domain)
+    )
     dom, idx = other.clouds()
     assert len(dom) == 512 and idx[0] == buf.anchor[0] and idx[1] == buf.positive[0]
 

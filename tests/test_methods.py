@@ -41,7 +41,13 @@ def test_rehearsal_compares_teacher_and_student_on_the_teachers_triple():
     student = torch.tensor([[0.0], [0.5], [0.6], [3.4]], requires_grad=True)
     pos = torch.tensor([[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]], dtype=torch.bool)
     neg = ~pos & ~torch.eye(4, dtype=torch.bool)
-    out = {"memory_index": torch.arange(4), "teacher_memory": teacher, "embedding": student, "pos_mask": pos, "neg_mask": neg}
+    out = {
+        "memory_index": torch.arange(4),
+        "teacher_memory": teacher,
+        "embedding": student,
+        "pos_mask": pos,
+        "neg_mask": neg,
+    }
     terms = Rehearsal(weight=1.0, margin=0.1).loss(_Module(), None, out)
     # Teacher triples (hardest negative by teacher distances): 0:(0,1,2) 1:(1,0,2) 2:(2,3,1) 3:(3,2,1)
     # teacher losses: 0: max(0, .5 − min(3, 2.5) + .2) = 0; 1: max(0,.5 − min(2.5, 3)+.2)=0; 2: max(0,.4−min(2.5,2.9)+.2)=0; 3: 0
@@ -70,10 +76,12 @@ def test_ranking_kd_hand_computed():
     q = torch.softmax(torch.tensor([0.8, 0.6]), 0)
     p = torch.softmax(torch.tensor([0.6, 0.8]), 0)
     kl0 = float((q * (q.log() - p.log())).sum())
+
     # Anchors 1 and 2: teacher top-2 of 1 is (0: .8, 2: .96); student sims of 1: (0: .6, 2: .96).
     def kl(tt, ss):
         q, p = torch.softmax(torch.tensor(tt), 0), torch.softmax(torch.tensor(ss), 0)
         return float((q * (q.log() - p.log())).sum())
+
     expected = (kl0 + kl([0.96, 0.8], [0.96, 0.6]) + kl([0.96, 0.6], [0.96, 0.8])) / 3
     assert ranking_kd(s, t, top_k=2, temperature=1.0).item() == pytest.approx(expected, abs=1e-5)
 
@@ -92,7 +100,7 @@ def test_fusion_of_two_tiny_models():
 
 def test_loss_head_target_detached_input_not():
     feat = torch.randn(6, 8, requires_grad=True)
-    target = (feat.sum(1) ** 2)  # depends on feat: a non-detached target would send gradient through it
+    target = feat.sum(1) ** 2  # depends on feat: a non-detached target would send gradient through it
     head = LossHead(8, hidden=4)
     loss = loss_head_mse(head(feat), target, torch.ones(6, dtype=torch.bool))
     grads = torch.autograd.grad(loss, feat)[0]
@@ -114,7 +122,10 @@ def test_loss_head_target_detached_input_not():
         ({"memory": None}, "method.memory is not set"),
         ({"replay": "sometimes"}, "replay='sometimes' is unknown"),
         ({"loss_head": {"hidden": 128, "detach_inptu": True}}, "unknown keys \\['detach_inptu'\\]"),
-        ({"rehersal": {"enabled": True}}, r"method.rehersal is not a method setting \(did you mean method.rehearsal\?\)"),
+        (
+            {"rehersal": {"enabled": True}},
+            r"method.rehersal is not a method setting \(did you mean method.rehearsal\?\)",
+        ),
         ({"memory": 256}, r"method.memory=256 is neither a block nor a str"),
         ({"distill": 1.0}, r"method.distill=1.0 is neither a block nor a str"),
         ({"rehearsal": "yes"}, r"method.rehearsal='yes' is neither a block nor a bool"),
@@ -138,8 +149,9 @@ def test_scalar_shorthands_mean_the_block_they_name(compose_cfg):
 
     short = build_method(OmegaConf.to_container(compose_cfg("method=kdf_plus", "method.memory=max_replacement").method))
     assert isinstance(short.memory_policy, MaxReplacement) and short.num_pairs == 256
-    assert isinstance(build_method(OmegaConf.to_container(compose_cfg("method=kdf_plus").method)).memory_policy,
-                      EqualDomain)
+    assert isinstance(
+        build_method(OmegaConf.to_container(compose_cfg("method=kdf_plus").method)).memory_policy, EqualDomain
+    )
     off = build_method(OmegaConf.to_container(compose_cfg("method=kdf_plus", "method.rehearsal=false").method))
     assert "rehearsal" not in [p.part_name for p in off.parts]
     on = build_method(OmegaConf.to_container(compose_cfg("method=kdf", "method.rehearsal=true").method))
@@ -165,7 +177,9 @@ def _memory_for(stores, pairs=8):
 
 def test_er_batches_one_current_one_memory_equal_pairs(tiny_stores):
     buf = _memory_for(tiny_stores, pairs=8)
-    dm = DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0, memory=MemoryDataset(tiny_stores, buf), replay="er")
+    dm = DomainDataModule(
+        tiny_stores[1], 1, batch_start=16, seed=0, memory=MemoryDataset(tiny_stores, buf), replay="er"
+    )
     dm.sampler.batch_size = 12
     loader = dm.train_dataloader()
     batches = list(iter(loader))
@@ -180,7 +194,9 @@ def test_er_batches_one_current_one_memory_equal_pairs(tiny_stores):
 
 def test_mix_replay_merges_memory_into_the_pair_sampler(tiny_stores):
     buf = _memory_for(tiny_stores, pairs=8)
-    dm = DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0, memory=MemoryDataset(tiny_stores, buf), replay="mix")
+    dm = DomainDataModule(
+        tiny_stores[1], 1, batch_start=16, seed=0, memory=MemoryDataset(tiny_stores, buf), replay="mix"
+    )
     flags = torch.cat([b["is_memory"] for b in dm.train_dataloader()])
     assert flags.any() and not flags.all()
     assert int(flags.sum()) <= 16 + 8  # each memory slot at its natural frequency (once or as a partner)
@@ -193,9 +209,19 @@ def test_teacher_unchanged_by_a_domain_of_training(compose_cfg, tiny_stores):
     module.snapshot_teacher()
     before = {k: v.clone() for k, v in module.teacher.state_dict().items()}
     buf = _memory_for(tiny_stores, pairs=8)
-    dm = DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0, memory=MemoryDataset(tiny_stores, buf), replay="er")
-    trainer = L.Trainer(max_epochs=2, limit_train_batches=3, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, callbacks=[BatchExpansion(dm.sampler)])
+    dm = DomainDataModule(
+        tiny_stores[1], 1, batch_start=16, seed=0, memory=MemoryDataset(tiny_stores, buf), replay="er"
+    )
+    trainer = L.Trainer(
+        max_epochs=2,
+        limit_train_batches=3,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[BatchExpansion(dm.sampler)],
+    )
     trainer.fit(module, datamodule=dm)
     after = module.teacher.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)  # weights and BatchNorm statistics
@@ -214,10 +240,16 @@ def test_boundary_order_fuse_evaluate_select(compose_cfg, tiny_stores, tmp_path,
 
     calls = []
     orig_fuse, orig_eval, orig_mem = KnowledgeFusion.on_domain_end, protocol.evaluate_splits, MemoryUpdate.on_domain_end
-    monkeypatch.setattr(KnowledgeFusion, "on_domain_end", lambda self, *a: (calls.append("fuse"), orig_fuse(self, *a))[1])
+    monkeypatch.setattr(
+        KnowledgeFusion, "on_domain_end", lambda self, *a: (calls.append("fuse"), orig_fuse(self, *a))[1]
+    )
     monkeypatch.setattr(protocol, "evaluate_splits", lambda *a, **k: (calls.append("eval"), orig_eval(*a, **k))[1])
     monkeypatch.setattr(MemoryUpdate, "on_domain_end", lambda self, *a: (calls.append("select"), orig_mem(self, *a))[1])
-    run(compose_cfg(f"output.root={tmp_path}", "method=kdf_plus", *TINY_MEM, "protocol.stop_after=2", "eval.untrained=false"))
+    run(
+        compose_cfg(
+            f"output.root={tmp_path}", "method=kdf_plus", *TINY_MEM, "protocol.stop_after=2", "eval.untrained=false"
+        )
+    )
     # Each seen domain is scored (test set and validation split, one embedding pass) between fusion and memory.
     assert calls == ["fuse", "eval", "select", "fuse", "eval", "eval", "select"]
 
@@ -243,11 +275,17 @@ def test_kdf_plus_protocol_end_to_end(compose_cfg, tiny_stores, tmp_path):
 
 def test_kdf_plus_resume_after_stop_gives_same_numbers_and_memory(compose_cfg, tiny_stores, tmp_path):
     ref = run(compose_cfg(f"output.root={tmp_path}/a", "method=kdf_plus", *TINY_MEM, "eval.untrained=false"))
-    run(compose_cfg(f"output.root={tmp_path}/b", "method=kdf_plus", *TINY_MEM, "eval.untrained=false", "protocol.stop_after=2"))
+    run(
+        compose_cfg(
+            f"output.root={tmp_path}/b", "method=kdf_plus", *TINY_MEM, "eval.untrained=false", "protocol.stop_after=2"
+        )
+    )
     resumed = run(compose_cfg(f"output.root={tmp_path}/b", "method=kdf_plus", *TINY_MEM, "eval.untrained=false"))
     assert resumed["recall_at_1"] == ref["recall_at_1"]
+
     def mem(s):
         return torch.load(Path(s["run_dir"]) / "protocol" / "step_3.pt", weights_only=True)["memory"]
+
     assert mem(resumed) == mem(ref)
 
 
@@ -258,7 +296,9 @@ def test_pr_on_all_includes_memory_samples_in_the_triplet_loss(compose_cfg, tiny
     assert module.method.pr_on == "all"
     module.log = lambda *a, **k: None  # no trainer attached in this unit test
     buf = _memory_for(tiny_stores, pairs=8)
-    dm = DomainDataModule(tiny_stores[1], 1, batch_start=16, seed=0, memory=MemoryDataset(tiny_stores, buf), replay="mix")
+    dm = DomainDataModule(
+        tiny_stores[1], 1, batch_start=16, seed=0, memory=MemoryDataset(tiny_stores, buf), replay="mix"
+    )
     batch = next(b for b in dm.train_dataloader() if b["is_memory"].sum() >= 4)
     full = module.training_step(batch, 0)["num_triplets"]
     module.method.pr_on = "current"
@@ -290,11 +330,21 @@ def test_fusion_probe_reproduces_the_protocols_fused_model(compose_cfg, tiny_sto
     scores exactly what the protocol recorded; a step without a teacher is refused by name."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("fusion_probe", Path(__file__).parents[1] / "tools" / "fusion_probe.py")
+    spec = importlib.util.spec_from_file_location(
+        "fusion_probe", Path(__file__).parents[1] / "tools" / "fusion_probe.py"
+    )
     fusion_probe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(fusion_probe)
-    summary = run(compose_cfg(f"output.root={tmp_path}", "method=kdf", *TINY_MEM, "protocol.stop_after=2", "eval.untrained=false",
-                              "checkpoint.keep_domain_checkpoints=true"))
+    summary = run(
+        compose_cfg(
+            f"output.root={tmp_path}",
+            "method=kdf",
+            *TINY_MEM,
+            "protocol.stop_after=2",
+            "eval.untrained=false",
+            "checkpoint.keep_domain_checkpoints=true",
+        )
+    )
     run_dir = Path(summary["run_dir"])
     recorded = json.loads((run_dir / "results.json").read_text())["recall_at_1"][1][:2]
     rows = fusion_probe.probe(run_dir, 1, [0.5, 0.0])

@@ -108,8 +108,7 @@ def test_recall_at_k_matches_python_loop(k):
     q = rng.standard_normal((60, 8)).astype(np.float32)
     db = rng.standard_normal((300, 8)).astype(np.float32)
     positives = [
-        [] if i % 7 == 0 else rng.choice(300, size=rng.integers(1, 40), replace=False).tolist()
-        for i in range(60)
+        [] if i % 7 == 0 else rng.choice(300, size=rng.integers(1, 40), replace=False).tolist() for i in range(60)
     ]
     hits = n = 0
     for qi in range(60):
@@ -121,7 +120,9 @@ def test_recall_at_k_matches_python_loop(k):
     expected = 100.0 * hits / n
     assert 0 < expected < 100  # the test is informative
     assert recall_at_k(q, db, positives, k) == pytest.approx(expected)
-    assert recall_at_k(torch.from_numpy(q), torch.from_numpy(db), [np.array(p) for p in positives], k) == pytest.approx(expected)
+    assert recall_at_k(torch.from_numpy(q), torch.from_numpy(db), [np.array(p) for p in positives], k) == pytest.approx(
+        expected
+    )
 
 
 def test_hit_counts_vectorised_matches_first_rank_loop():
@@ -212,8 +213,11 @@ def test_multi_session_recall_is_query_and_torch_inputs():
     is_query[5] = False  # run 1, pos 20 is no query -> pair (0,1) = 1/2, db use unchanged
     # (1/2 + 1 + 1/3 + 1 + 1 + 1) / 6 = 29/36; 9 queries
     res = multi_session_recall(
-        torch.from_numpy(emb), torch.from_numpy(positions), torch.from_numpy(runs),
-        torch.from_numpy(is_query), threshold=5.0,
+        torch.from_numpy(emb),
+        torch.from_numpy(positions),
+        torch.from_numpy(runs),
+        torch.from_numpy(is_query),
+        threshold=5.0,
     )
     assert res["recall_at_1"] == pytest.approx(100 * 29 / 36)
     assert res["num_queries"] == 9
@@ -262,9 +266,7 @@ def test_multi_session_needs_two_runs():
 # continual metrics
 # --------------------------------------------------------------------------- #
 def test_mean_recall_and_forgetting_lower_triangular():
-    R = [[90.0, None, None],
-         [80.0, 70.0, None],
-         [75.0, 60.0, 85.0]]
+    R = [[90.0, None, None], [80.0, 70.0, None], [75.0, 60.0, 85.0]]
     # mR@1 = (75 + 60 + 85) / 3 = 73.33
     # F (paper) = ((90 - 75) + (70 - 60)) / 2 = 12.5
     # F (common): domain 1 max(90, 80) = 90 -> 15; domain 2: 70 -> 10 -> 12.5
@@ -275,9 +277,7 @@ def test_mean_recall_and_forgetting_lower_triangular():
 
 def test_forgetting_variants_differ_backward_transfer():
     # domain 1 improves after step 2 (80 -> 90), then drops to 75
-    R = [[80.0, None, None],
-         [90.0, 70.0, None],
-         [75.0, 60.0, 85.0]]
+    R = [[80.0, None, None], [90.0, 70.0, None], [75.0, 60.0, 85.0]]
     # paper:  ((80 - 75) + (70 - 60)) / 2 = 7.5   (peak taken at introduction only)
     # common: ((90 - 75) + (70 - 60)) / 2 = 12.5  (peak over steps 1..2)
     assert forgetting(R) == pytest.approx(7.5)
@@ -287,9 +287,7 @@ def test_forgetting_variants_differ_backward_transfer():
 def test_forgetting_variants_differ_full_evaluation():
     # every domain evaluated at every step; zero-shot on domain 2 before training (74)
     # beats its recall right after training on it (72)
-    R = np.array([[80.0, 74.0, 30.0],
-                  [78.0, 72.0, 40.0],
-                  [75.0, 65.0, 85.0]])
+    R = np.array([[80.0, 74.0, 30.0], [78.0, 72.0, 40.0], [75.0, 65.0, 85.0]])
     # paper:  domain 1 max(80) - 75 = 5; domain 2 max(74, 72) - 65 = 9 -> 7
     # common: domain 1 max(80, 78) - 75 = 5; domain 2 max(72) - 65 = 7 -> 6
     assert forgetting(R) == pytest.approx(7.0)
@@ -297,10 +295,7 @@ def test_forgetting_variants_differ_full_evaluation():
     assert mean_recall_at_1(R) == pytest.approx(75.0)
 
 
-INCLOUD = [[93.8, None, None, None],
-           [84.1, 81.1, None, None],
-           [83.9, 77.3, 82.7, None],
-           [82.9, 68.0, 76.7, 95.8]]
+INCLOUD = [[93.8, None, None, None], [84.1, 81.1, None, None], [83.9, 77.3, 82.7, None], [82.9, 68.0, 76.7, 95.8]]
 
 
 def test_incloud_worked_example():
@@ -340,8 +335,18 @@ def test_single_step():
 
 @pytest.mark.parametrize(
     "bad",
-    [[], [[1.0, 2.0]], [[1.0], [1.0, 2.0]], [[1.0, 2.0], [3.0]], np.zeros((2, 3)),
-     np.zeros((2, 2, 2)), np.zeros((0, 0)), "abc", 5.0, [1.0, 2.0]],
+    [
+        [],
+        [[1.0, 2.0]],
+        [[1.0], [1.0, 2.0]],
+        [[1.0, 2.0], [3.0]],
+        np.zeros((2, 3)),
+        np.zeros((2, 2, 2)),
+        np.zeros((0, 0)),
+        "abc",
+        5.0,
+        [1.0, 2.0],
+    ],
 )
 @pytest.mark.parametrize("fn", [mean_recall_at_1, forgetting, forgetting_common, mean_recall_curve, forgetting_curve])
 def test_bad_shapes_raise(bad, fn):

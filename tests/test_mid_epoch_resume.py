@@ -23,8 +23,14 @@ def _fit(cfg, store, root, ckpt_path=None, max_steps=None):
     rec = RecordBatches()
     ckpt = L.pytorch.callbacks.ModelCheckpoint(dirpath=root, every_n_train_steps=2, save_top_k=-1, filename="{step}")
     trainer = L.Trainer(
-        max_epochs=2, limit_train_batches=4, max_steps=max_steps or -1, accelerator="cpu", logger=False,
-        enable_progress_bar=False, enable_model_summary=False, reload_dataloaders_every_n_epochs=1,
+        max_epochs=2,
+        limit_train_batches=4,
+        max_steps=max_steps or -1,
+        accelerator="cpu",
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        reload_dataloaders_every_n_epochs=1,
         callbacks=[BatchExpansion(dm.sampler), rec, ckpt],
     )
     trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)

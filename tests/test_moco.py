@@ -41,8 +41,8 @@ def test_moco_loss_equals_a_loop_and_ignores_masked_negatives():
 
 def test_partner_is_the_pair_mate_else_the_first_positive():
     pos = torch.zeros(5, 5, dtype=torch.bool)
-    pos[0, 1] = pos[1, 0] = True      # a pair
-    pos[2, 4] = pos[4, 2] = True      # 2's mate (3) is not a positive: its first positive is used
+    pos[0, 1] = pos[1, 0] = True  # a pair
+    pos[2, 4] = pos[4, 2] = True  # 2's mate (3) is not a positive: its first positive is used
     partner, valid = partner_index(pos)
     assert partner[:2].tolist() == [1, 0] and int(partner[2]) == 4 and int(partner[4]) == 2
     assert valid.tolist() == [True, True, True, False, True]
@@ -93,8 +93,15 @@ def test_teacher_projector_batch_mode_uses_batch_statistics_and_never_moves_them
 
 
 def test_ccl_contrastive_runs_the_tiny_protocol_and_fills_one_slot_per_element(compose_cfg, tiny_stores, tmp_path):
-    cfg = compose_cfg(f"output.root={tmp_path}", "method=ccl_contrastive", *TINY_MEM, "eval.untrained=false",
-                      "protocol.stop_after=2", "log_every_n_steps=1", "method.distill.contrastive.num_negatives=8")
+    cfg = compose_cfg(
+        f"output.root={tmp_path}",
+        "method=ccl_contrastive",
+        *TINY_MEM,
+        "eval.untrained=false",
+        "protocol.stop_after=2",
+        "log_every_n_steps=1",
+        "method.distill.contrastive.num_negatives=8",
+    )
     summary = run(cfg)
     assert summary["completed_steps"] == 2 and all(r is not None for r in summary["recall_at_1"][1][:2])
     rows = list(csv.DictReader((Path(summary["run_dir"]) / "logs" / "metrics.csv").read_text().splitlines()))
@@ -130,11 +137,19 @@ def test_mid_epoch_resume_continues_with_the_same_bank_and_key_encoder(compose_c
         for part in module.parts:
             part.on_domain_start(module, 0)  # the protocol's call before fit
         dm = DomainDataModule(tiny_stores[0], 0, batch_start=16, seed=0)
-        ckpt = L.pytorch.callbacks.ModelCheckpoint(dirpath=root, every_n_train_steps=2, save_top_k=-1,
-                                                   filename="{step}")
-        trainer = L.Trainer(max_epochs=1, limit_train_batches=4, accelerator="cpu", logger=False,
-                            enable_progress_bar=False, enable_model_summary=False,
-                            reload_dataloaders_every_n_epochs=1, callbacks=[BatchExpansion(dm.sampler), ckpt])
+        ckpt = L.pytorch.callbacks.ModelCheckpoint(
+            dirpath=root, every_n_train_steps=2, save_top_k=-1, filename="{step}"
+        )
+        trainer = L.Trainer(
+            max_epochs=1,
+            limit_train_batches=4,
+            accelerator="cpu",
+            logger=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            reload_dataloaders_every_n_epochs=1,
+            callbacks=[BatchExpansion(dm.sampler), ckpt],
+        )
         trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
         return module
 

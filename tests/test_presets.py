@@ -20,9 +20,14 @@ def test_method_preset_builds(compose_cfg, name):
 
 @pytest.mark.parametrize(
     "ablation,key",
-    [("kdf_plus_random_sampling", "sampling"), ("kdf_plus_no_rehearsal", "rehearsal"),
-     ("kdf_plus_mix", "replay"), ("kdf_plus_max_replacement", "memory"), ("kdf_plus_no_fusion", "fusion"),
-     ("kdf_plus_auto_fusion", "fusion")],
+    [
+        ("kdf_plus_random_sampling", "sampling"),
+        ("kdf_plus_no_rehearsal", "rehearsal"),
+        ("kdf_plus_mix", "replay"),
+        ("kdf_plus_max_replacement", "memory"),
+        ("kdf_plus_no_fusion", "fusion"),
+        ("kdf_plus_auto_fusion", "fusion"),
+    ],
 )
 def test_ablation_changes_one_axis(compose_cfg, ablation, key):
     full = OmegaConf.to_container(compose_cfg("method=kdf_plus").method)
@@ -39,8 +44,15 @@ def test_paper_numbers_are_the_kdf_plus_defaults(compose_cfg):
     assert cfg.trainer.max_epochs == 60 and (cfg.batch.start, cfg.batch.rate, cfg.batch.limit) == (16, 1.4, 256)
 
 
-@pytest.mark.parametrize("exp,key,n", [("kdf_plus_ablation", "method", 7), ("kdf_plus_omega", "method.rehearsal.weight", 5),
-                                       ("table2", "method", 8), ("fig5", "method", 4)])
+@pytest.mark.parametrize(
+    "exp,key,n",
+    [
+        ("kdf_plus_ablation", "method", 7),
+        ("kdf_plus_omega", "method.rehearsal.weight", 5),
+        ("table2", "method", 8),
+        ("fig5", "method", 4),
+    ],
+)
 def test_table_experiments_are_multiruns(compose_cfg, exp, key, n):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra

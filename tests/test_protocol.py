@@ -122,8 +122,13 @@ def test_same_seed_same_numbers(full_run, compose_cfg, tmp_path):
 
 @pytest.mark.parametrize("split", ["val", "test"])
 def test_eval_split_scores_one_split_only(compose_cfg, tiny_stores, tmp_path, split):
-    res = _results(run(compose_cfg(f"output.root={tmp_path}", f"eval.split={split}", "protocol.stop_after=1",
-                                   "eval.untrained=false")))
+    res = _results(
+        run(
+            compose_cfg(
+                f"output.root={tmp_path}", f"eval.split={split}", "protocol.stop_after=1", "eval.untrained=false"
+            )
+        )
+    )
     if split == "val":
         assert res["recall_at_1"] == [[None]] and res["val"]["recall_at_1"][0][0] is not None
     else:
@@ -167,8 +172,14 @@ def test_finished_domains_checkpoints_are_pruned_and_the_room_estimate_covers_th
 def test_keep_domain_checkpoints_keeps_every_finished_domain(compose_cfg, tiny_stores, tmp_path):
     from pathlib import Path
 
-    summary = run(compose_cfg(f"output.root={tmp_path}", "protocol.stop_after=2", "eval.untrained=false",
-                              "checkpoint.keep_domain_checkpoints=true"))
+    summary = run(
+        compose_cfg(
+            f"output.root={tmp_path}",
+            "protocol.stop_after=2",
+            "eval.untrained=false",
+            "checkpoint.keep_domain_checkpoints=true",
+        )
+    )
     for d in ("0_oxford_like", "1_dcc_like"):
         assert (Path(summary["run_dir"]) / "domains" / d / "last.ckpt").exists()
 

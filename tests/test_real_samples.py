@@ -21,7 +21,9 @@ from kdfplus_pl.data.tuples import build_tuples
 
 KITTI_ROOT = SHARED / "scancontext_kitti00"
 POSES = KITTI_ROOT / "fast_evaluator" / "00.csv"
-pytestmark = pytest.mark.skipif(not POSES.exists(), reason=f"real samples need ../shared/data ({SHARED}); see its README")
+pytestmark = pytest.mark.skipif(
+    not POSES.exists(), reason=f"real samples need ../shared/data ({SHARED}); see its README"
+)
 
 # SemanticKITTI classes that are ground: road, parking, sidewalk, other-ground, lane-marking, terrain
 GROUND_CLASSES = (40, 44, 48, 49, 60, 72)
@@ -30,19 +32,32 @@ GROUND_CLASSES = (40, 44, 48, 49, 60, 72)
 def kitti_sample_domain(exclusion_s: float = 0.05) -> dict:
     """The four real frames 94, 95, 198, 199 with their real poses. They span 10.5 s, so the
     single-session rule runs with a 0.05 s window: 95 then has 94 as a revisit, 199 has 198."""
-    return {"name": "kitti_sample",
-            "source": {"kind": "kitti", "root": str(KITTI_ROOT), "train_sequences": ["00"], "test_sequences": ["00"],
-                       "velodyne": "sample_data/KITTI/{seq}/velodyne", "poses": "fast_evaluator/{seq}.csv",
-                       "exclusion_s": exclusion_s, "sensor_range": 120},
-            "preprocess": {"ground_range": 80, "max_range": 25},
-            "thresholds": {"train_positive": 10, "train_negative": 20, "test": 10}}
+    return {
+        "name": "kitti_sample",
+        "source": {
+            "kind": "kitti",
+            "root": str(KITTI_ROOT),
+            "train_sequences": ["00"],
+            "test_sequences": ["00"],
+            "velodyne": "sample_data/KITTI/{seq}/velodyne",
+            "poses": "fast_evaluator/{seq}.csv",
+            "exclusion_s": exclusion_s,
+            "sensor_range": 120,
+        },
+        "preprocess": {"ground_range": 80, "max_range": 25},
+        "thresholds": {"train_positive": 10, "train_negative": 20, "test": 10},
+    }
 
 
 def test_real_kitti_store(tmp_path):
-    a = prepare_domain(kitti_sample_domain(), {"root": str(tmp_path / "a"), "preprocess": {"num_points": 4096},
-                                                 "validation": {"fraction": 0}})
-    b = prepare_domain(kitti_sample_domain(), {"root": str(tmp_path / "b"), "preprocess": {"num_points": 4096},
-                                                 "validation": {"fraction": 0}})
+    a = prepare_domain(
+        kitti_sample_domain(),
+        {"root": str(tmp_path / "a"), "preprocess": {"num_points": 4096}, "validation": {"fraction": 0}},
+    )
+    b = prepare_domain(
+        kitti_sample_domain(),
+        {"root": str(tmp_path / "b"), "preprocess": {"num_points": 4096}, "validation": {"fraction": 0}},
+    )
     clouds = np.asarray(a.clouds)
     assert clouds.shape == (4, 4096, 3) and np.abs(clouds).max() == pytest.approx(1.0)
     assert np.array_equal(clouds, np.asarray(b.clouds))  # deterministic
@@ -62,7 +77,7 @@ def test_real_pose_mining_matches_brute_force():
     positives, non_negatives = build_tuples(full, 10.0, 25.0)
     pairs10 = 0
     for start in range(0, len(full), 500):
-        d = np.linalg.norm(full[start:start + 500, None] - full[None], axis=2)
+        d = np.linalg.norm(full[start : start + 500, None] - full[None], axis=2)
         for r in range(d.shape[0]):
             i = start + r
             want = np.flatnonzero((d[r] <= 10) & (np.arange(len(full)) != i))
@@ -91,9 +106,16 @@ def test_ground_removal_on_labelled_semantickitti_scan():
 def test_real_kitti_protocol_end_to_end(compose_cfg, tmp_path):
     from kdfplus_pl.protocol import run
 
-    cfg = compose_cfg("data.preprocess.num_points=4096", "method=kdf_plus", "method.memory.num_pairs=1",
-                      "trainer.max_epochs=1", f"output.run_dir={tmp_path / 'run'}", f"data.root={tmp_path / 'stores'}",
-                      "batch.start=4", "eval.untrained=false")
+    cfg = compose_cfg(
+        "data.preprocess.num_points=4096",
+        "method=kdf_plus",
+        "method.memory.num_pairs=1",
+        "trainer.max_epochs=1",
+        f"output.run_dir={tmp_path / 'run'}",
+        f"data.root={tmp_path / 'stores'}",
+        "batch.start=4",
+        "eval.untrained=false",
+    )
     OmegaConf.set_struct(cfg, False)
     cfg.protocol.domains = {"kitti_sample": kitti_sample_domain()}
     summary = run(cfg)

@@ -31,8 +31,9 @@ def _domain(compose_cfg, name: str, **source) -> dict:
 def _prepare(d: dict, root, points: int = POINTS, validation: float = 0.0):
     """Prepare ``d``; these miniatures test the published split, so by default without a validation split
     (tests/test_validation.py carves one from larger miniatures of every layout)."""
-    return prepare_domain(d, {"root": str(root), "preprocess": {"num_points": points},
-                              "validation": {"fraction": validation}})
+    return prepare_domain(
+        d, {"root": str(root), "preprocess": {"num_points": points}, "validation": {"fraction": validation}}
+    )
 
 
 # ------------------------------------------------------------------ brute-force evaluators
@@ -79,9 +80,15 @@ def _random_embeddings(store, seed=0):
 def oxford_miniature(compose_cfg, tmp_path, places: int) -> tuple[dict, dict]:
     """Three Oxford-layout runs of ``places`` submaps, and conf/domain/oxford.yaml pointed at them."""
     info = write_pnv_benchmark(tmp_path / "benchmark_datasets" / "oxford", runs=3, places=places, points=POINTS)
-    d = _domain(compose_cfg, "oxford", root=str(tmp_path), test_regions=info["test_regions"],
-                region_half_width=info["region_half_width"], points_per_submap=POINTS,
-                groups=[{"name": "oxford", "runs": [0, 1, 2], "queries": "regions"}])
+    d = _domain(
+        compose_cfg,
+        "oxford",
+        root=str(tmp_path),
+        test_regions=info["test_regions"],
+        region_half_width=info["region_half_width"],
+        points_per_submap=POINTS,
+        groups=[{"name": "oxford", "runs": [0, 1, 2], "queries": "regions"}],
+    )
     return info, d
 
 
@@ -93,8 +100,12 @@ def test_oxford_layout_prepares_and_scores_like_brute_force(compose_cfg, tmp_pat
     inside = (np.abs(store.positions - centre) < info["region_half_width"]).all(axis=1)
     assert not inside[store.train_idx].any()
     # counted independently from the CSVs: training rows outside the region
-    raw = np.concatenate([np.loadtxt(tmp_path / "benchmark_datasets/oxford" / r / info["train_csv"], delimiter=",",
-                                     skiprows=1)[:, 1:] for r in info["runs"]])
+    raw = np.concatenate(
+        [
+            np.loadtxt(tmp_path / "benchmark_datasets/oxford" / r / info["train_csv"], delimiter=",", skiprows=1)[:, 1:]
+            for r in info["runs"]
+        ]
+    )
     outside = ~(np.abs(raw - centre) < info["region_half_width"]).all(axis=1)
     assert c["train"] == int(outside.sum()) and 0 < c["train"] < 36
     assert c["eval"] == 3 * 6 and c["eval_queries"] == int(inside[store.eval_idx].sum()) > 0
@@ -109,8 +120,14 @@ def test_oxford_layout_prepares_and_scores_like_brute_force(compose_cfg, tmp_pat
 
 def test_inhouse_layout_scores_three_regions(compose_cfg, tmp_path):
     info = write_pnv_benchmark(tmp_path / "inhouse_datasets", runs=2, places=12, points=POINTS, layout="inhouse")
-    d = _domain(compose_cfg, "inhouse", root=str(tmp_path), test_regions=info["test_regions"],
-                region_half_width=info["region_half_width"], points_per_submap=POINTS)
+    d = _domain(
+        compose_cfg,
+        "inhouse",
+        root=str(tmp_path),
+        test_regions=info["test_regions"],
+        region_half_width=info["region_half_width"],
+        points_per_submap=POINTS,
+    )
     store = _prepare(d, tmp_path / "stores")
     assert store.evaluation["groups"] == ["business", "residential", "university"]
     runs = sorted(info["runs"])
@@ -124,14 +141,20 @@ def test_inhouse_layout_scores_three_regions(compose_cfg, tmp_path):
     for g, name in enumerate(store.evaluation["groups"]):
         m = ev["group"] == g
         assert res["per_group"][name] == pytest.approx(
-            _brute_multi(emb.numpy()[m], ev["positions"][m], ev["runs"][m], ev["is_query"][m], 25.0))
+            _brute_multi(emb.numpy()[m], ev["positions"][m], ev["runs"][m], ev["is_query"][m], 25.0)
+        )
     assert res["recall_at_1"] == pytest.approx(np.mean(list(res["per_group"].values())))
 
 
 def test_pnv_bad_inputs_name_the_file(compose_cfg, tmp_path):
     info = write_pnv_benchmark(tmp_path / "oxford", runs=2, places=6, points=POINTS)
-    base = {"root": str(tmp_path), "test_regions": info["test_regions"], "region_half_width": 20.0,
-                "points_per_submap": POINTS, "groups": [{"name": "oxford", "runs": [0, 1]}]}
+    base = {
+        "root": str(tmp_path),
+        "test_regions": info["test_regions"],
+        "region_half_width": 20.0,
+        "points_per_submap": POINTS,
+        "groups": [{"name": "oxford", "runs": [0, 1]}],
+    }
     run0 = tmp_path / "oxford" / info["runs"][0]
     (run0 / info["test_csv"]).unlink()
     with pytest.raises(DataError, match=rf"{run0}.*has no {info['test_csv']}"):
@@ -162,8 +185,9 @@ def test_missing_data_root_says_how_to_pass_it(compose_cfg, tmp_path):
 def test_mulran_both_layouts_give_the_same_store(compose_cfg, tmp_path):
     write_mulran(tmp_path / "off" / "MulRan", layout="official")
     write_mulran(tmp_path / "inc" / "MulRan", layout="incloud")
-    stores = [_prepare(_domain(compose_cfg, "dcc", root=str(tmp_path / k)), tmp_path / f"stores-{k}")
-              for k in ("off", "inc")]
+    stores = [
+        _prepare(_domain(compose_cfg, "dcc", root=str(tmp_path / k)), tmp_path / f"stores-{k}") for k in ("off", "inc")
+    ]
     a, b = stores
     assert a.manifest["source"]["listing"] != b.manifest["source"]["listing"]  # two layouts were read
     assert np.array_equal(np.asarray(a.clouds), np.asarray(b.clouds))
@@ -177,7 +201,8 @@ def test_mulran_both_layouts_give_the_same_store(compose_cfg, tmp_path):
     for g, seq in enumerate(("02", "03")):
         m = ev["group"] == g
         assert res["per_group"][seq] == pytest.approx(
-            _brute_single(emb.numpy()[m], ev["positions"][m], ev["timestamps"][m], 10.0, 90.0))
+            _brute_single(emb.numpy()[m], ev["positions"][m], ev["timestamps"][m], 10.0, 90.0)
+        )
 
 
 def test_mulran_pose_matching_and_bad_poses(compose_cfg, tmp_path):
@@ -239,8 +264,9 @@ def test_preparation_resumes_after_a_kill_and_matches_an_uninterrupted_run(compo
         _prepare(d, tmp_path / "run")
     partial = list((tmp_path / "run").glob("*.partial"))
     assert len(partial) == 1 and len(list(partial[0].glob("chunk-*.npy"))) == 2
-    assert not [p for p in (tmp_path / "run").iterdir()
-                if not p.name.endswith(".partial") and p.name != ".locks"]  # no store yet
+    assert not [
+        p for p in (tmp_path / "run").iterdir() if not p.name.endswith(".partial") and p.name != ".locks"
+    ]  # no store yet
     calls["n"] = -100  # no more deaths
     store = _prepare(d, tmp_path / "run")
     assert calls["n"] == -100 + (4 - 2)  # 200 scans = 4 chunks, 2 resumed
@@ -273,7 +299,8 @@ def test_kitti_layout_uses_the_camera_ground_plane(compose_cfg, tmp_path):
     ev = store.eval_arrays()
     emb = _random_embeddings(store, seed=9)
     assert domain_recall(emb, store)["recall_at_1"] == pytest.approx(
-        _brute_single(emb.numpy(), ev["positions"], ev["timestamps"], 10.0, 90.0))
+        _brute_single(emb.numpy(), ev["positions"], ev["timestamps"], 10.0, 90.0)
+    )
     poses = tmp_path / "KITTI/dataset/poses/00.txt"
     poses.write_text("\n".join(poses.read_text().splitlines()[:30]) + "\n")
     with pytest.raises(DataError, match=rf"{poses} has 30 rows.*frame 39.*shorter"):
@@ -286,7 +313,8 @@ def test_single_session_without_revisits_is_a_clear_error(compose_cfg, tmp_path)
     with pytest.raises(DataError, match="no query has a true match"):
         _prepare(d, tmp_path / "s")
     assert load_or_none(tmp_path / "s", "x") is None and not [
-        p for p in (tmp_path / "s").iterdir() if p.is_dir() and not p.name.endswith(".partial") and p.name != ".locks"]
+        p for p in (tmp_path / "s").iterdir() if p.is_dir() and not p.name.endswith(".partial") and p.name != ".locks"
+    ]
 
 
 # ------------------------------------------------------------------ legacy pickles
@@ -302,13 +330,17 @@ def _write_legacy(tmp_path, info):
     for r, run in enumerate(info["runs"]):
         for k, f in enumerate(sorted((root / run / info["train_folder"]).glob("*.bin"))):
             pos = np.array([5_735_000.0 + r * 0.5, 620_000.0 + 8.0 * k])
-            tuples[len(tuples)] = TrainingTuple(len(tuples), int(f.stem), str(f.relative_to(tmp_path)),
-                                                np.array([], int), np.array([len(tuples)]), pos)
-        entries = {k: {"query": str(f.relative_to(tmp_path)), "northing": 5_735_000.0 + r, "easting": 620_000.0 + 16.0 * k}
-                   for k, f in enumerate(sorted((root / run / info["test_folder"]).glob("*.bin")))}
+            tuples[len(tuples)] = TrainingTuple(
+                len(tuples), int(f.stem), str(f.relative_to(tmp_path)), np.array([], int), np.array([len(tuples)]), pos
+            )
+        entries = {
+            k: {"query": str(f.relative_to(tmp_path)), "northing": 5_735_000.0 + r, "easting": 620_000.0 + 16.0 * k}
+            for k, f in enumerate(sorted((root / run / info["test_folder"]).glob("*.bin")))
+        }
         db.append(entries)
-        query.append({k: {**v, **{o: [] for o in range(len(info["runs"])) if o != r}}
-                      for k, v in entries.items() if k % 2 == 0})
+        query.append(
+            {k: {**v, **{o: [] for o in range(len(info["runs"])) if o != r}} for k, v in entries.items() if k % 2 == 0}
+        )
     paths = {}
     for name, obj in (("train", tuples), ("db", db), ("query", query)):
         paths[name] = tmp_path / f"{name}.pickle"
@@ -318,10 +350,17 @@ def _write_legacy(tmp_path, info):
 
 def legacy_domain(tmp_path, paths) -> dict:
     """A domain reading the pickles ``_write_legacy`` wrote (multi-session: with a query pickle)."""
-    return {"name": "legacy", "thresholds": {"train_positive": 10, "train_negative": 50, "test": 25},
-            "source": {"kind": "legacy_pickle", "train_pickle": str(paths["train"]),
-                       "database_pickle": str(paths["db"]), "query_pickle": str(paths["query"]),
-                       "dataset_root": str(tmp_path)}}
+    return {
+        "name": "legacy",
+        "thresholds": {"train_positive": 10, "train_negative": 50, "test": 25},
+        "source": {
+            "kind": "legacy_pickle",
+            "train_pickle": str(paths["train"]),
+            "database_pickle": str(paths["db"]),
+            "query_pickle": str(paths["query"]),
+            "dataset_root": str(tmp_path),
+        },
+    }
 
 
 def test_legacy_pickles_are_read_safely(tmp_path):
@@ -378,8 +417,14 @@ def test_prepare_cli_one_domain(tmp_path):
 
     write_mulran(tmp_path / "MulRan", sequences=("01", "02", "03"), frames=40)
     exe = os.path.join(os.path.dirname(sys.executable), "kdfplus-prepare")
-    cmd = [exe, "domain=dcc", f"data_root={tmp_path}", f"data.root={tmp_path / 'stores'}",
-           "data.preprocess.num_points=64", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    cmd = [
+        exe,
+        "domain=dcc",
+        f"data_root={tmp_path}",
+        f"data.root={tmp_path / 'stores'}",
+        "data.preprocess.num_points=64",
+        f"hydra.run.dir={tmp_path / 'hydra'}",
+    ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     # 40 frames of sequence 01 train; the default validation split holds 4 of them (10%) out, plus its ring
@@ -387,6 +432,7 @@ def test_prepare_cli_one_domain(tmp_path):
     assert "4 clouds held out of 40" in out.stdout
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)  # reused: no scan is read again
     assert again.returncode == 0 and "preparing DCC" not in again.stdout + again.stderr
-    bad = subprocess.run([*cmd[:2], f"data_root={tmp_path / 'missing'}", *cmd[3:]], capture_output=True, text=True,
-                         timeout=300)
+    bad = subprocess.run(
+        [*cmd[:2], f"data_root={tmp_path / 'missing'}", *cmd[3:]], capture_output=True, text=True, timeout=300
+    )
     assert bad.returncode == 2 and "does not exist" in bad.stderr and "Traceback" not in bad.stderr

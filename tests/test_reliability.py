@@ -18,7 +18,10 @@ ONE = ["protocol.stop_after=1", "eval.untrained=false", "logger=none"]
 
 
 def test_second_run_on_the_same_folder_refuses(compose_cfg, tiny_stores, tmp_path):
-    with RunLock(tmp_path / "run"), pytest.raises(RunInUse, match=rf"{tmp_path / 'run'} is in use by another run \(pid \d+ on"):
+    with (
+        RunLock(tmp_path / "run"),
+        pytest.raises(RunInUse, match=rf"{tmp_path / 'run'} is in use by another run \(pid \d+ on"),
+    ):
         run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}"))
     summary = run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}"))  # released: it runs
     assert summary["completed_steps"] == 1
@@ -45,7 +48,11 @@ def test_resume_with_changed_settings_says_what_changed(compose_cfg, tiny_stores
     with pytest.raises(ConfigError, match=r"Changed: optim.lr: 0.0001 -> 0.002; seed: 0 -> 3\. Fix: rerun with the"):
         run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}", "optim.lr=0.002", "seed=3"))
     # settings that cannot change results may differ
-    run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}", "eval.batch_size=7", "trainer.enable_progress_bar=false"))
+    run(
+        compose_cfg(
+            *ONE, f"output.run_dir={tmp_path / 'run'}", "eval.batch_size=7", "trainer.enable_progress_bar=false"
+        )
+    )
 
 
 def test_a_resume_checks_the_interrupted_domains_checkpoint_once(compose_cfg, tiny_stores, tmp_path, monkeypatch):
@@ -106,7 +113,9 @@ def test_skipped_step_counts_survive_a_mid_domain_resume(compose_cfg):
 
 def test_persistent_nan_loss_stops_naming_the_term(compose_cfg, tiny_stores, tmp_path, monkeypatch):
     _nan_after(monkeypatch, 1, 10**9)
-    with pytest.raises(TrainingDiverged, match=r"NaN or infinite for 2 steps in a row.*term\(s\): pr\. Fix: lower optim.lr"):
+    with pytest.raises(
+        TrainingDiverged, match=r"NaN or infinite for 2 steps in a row.*term\(s\): pr\. Fix: lower optim.lr"
+    ):
         run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}", "loss.max_nonfinite_steps=2"))
 
 
@@ -142,8 +151,9 @@ def test_every_damaged_checkpoint_set_aside_is_named(tmp_path, capsys):
     assert (tmp_path / "last.ckpt.corrupt").exists() and (tmp_path / "last.ckpt.prev.corrupt").exists()
 
 
-@pytest.mark.parametrize("override,key", [("method.name=../../etc", "method.name"),
-                                          ("protocol.domains.oxford_like.name=a/b", "name='a/b'")])
+@pytest.mark.parametrize(
+    "override,key", [("method.name=../../etc", "method.name"), ("protocol.domains.oxford_like.name=a/b", "name='a/b'")]
+)
 def test_names_that_would_escape_their_folders_are_refused(compose_cfg, tmp_path, override, key):
     with pytest.raises(ConfigError, match=rf"{key}.* is not a safe name"):
         run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}", override))

@@ -13,10 +13,7 @@ from kdfplus_pl.report import (
 )
 
 DOMAINS = ["Oxford", "DCC", "Riverside", "In-house"]
-R = [[93.8, None, None, None],
-     [84.1, 81.1, None, None],
-     [83.9, 77.3, 82.7, None],
-     [82.9, 68.0, 76.7, 95.8]]
+R = [[93.8, None, None, None], [84.1, 81.1, None, None], [83.9, 77.3, 82.7, None], [82.9, 68.0, 76.7, 95.8]]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -28,13 +25,22 @@ def _strict_load(text):
 
 
 def test_results_json_round_trip(tmp_path):
-    R1pct = [[97.0, None, None, None], [90.0, 88.0, None, None],
-             [89.0, 85.0, 90.0, None], [float("nan"), 80.0, 85.0, 99.0]]
+    R1pct = [
+        [97.0, None, None, None],
+        [90.0, 88.0, None, None],
+        [89.0, 85.0, 90.0, None],
+        [float("nan"), 80.0, 85.0, 99.0],
+    ]
     cfg = OmegaConf.create({"lr": 1e-3, "memory": {"size": 256}, "ref": "${memory.size}"})
     out = write_results_json(
         tmp_path / "run" / "results.json",
-        domains=DOMAINS, recall_at_1=R, recall_at_1pct=R1pct,
-        method="kdfplus", backbone="minkloc3d", seed=3, config=cfg,
+        domains=DOMAINS,
+        recall_at_1=R,
+        recall_at_1pct=R1pct,
+        method="kdfplus",
+        backbone="minkloc3d",
+        seed=3,
+        config=cfg,
         extra={"wall_time_s": 12.5, "bad": float("nan")},
     )
     path = tmp_path / "run" / "results.json"
@@ -60,8 +66,9 @@ def test_results_json_round_trip(tmp_path):
 
 def test_results_json_optional_and_partial(tmp_path):
     partial = [[90.0, None], [80.0, None]]  # last step not evaluated on domain 2
-    out = write_results_json(tmp_path, domains=["a", "b"], recall_at_1=partial,
-                             method="ft", backbone="pointnetvlad", seed=0, config={})
+    out = write_results_json(
+        tmp_path, domains=["a", "b"], recall_at_1=partial, method="ft", backbone="pointnetvlad", seed=0, config={}
+    )
     data = _strict_load((tmp_path / "results.json").read_text())  # a folder -> results.json in it
     assert "recall_at_1pct" not in data
     assert data["mean_recall_at_1"] is None
@@ -72,14 +79,30 @@ def test_results_json_optional_and_partial(tmp_path):
 
 def test_results_json_errors(tmp_path):
     with pytest.raises(ValueError, match="domain names"):
-        write_results_json(tmp_path / "r.json", domains=["a"], recall_at_1=R,
-                           method="m", backbone="b", seed=0, config={})
+        write_results_json(
+            tmp_path / "r.json", domains=["a"], recall_at_1=R, method="m", backbone="b", seed=0, config={}
+        )
     with pytest.raises(ValueError):
-        write_results_json(tmp_path / "r.json", domains=["a", "b"], recall_at_1=[[1.0, 2.0]],
-                           method="m", backbone="b", seed=0, config={})
+        write_results_json(
+            tmp_path / "r.json",
+            domains=["a", "b"],
+            recall_at_1=[[1.0, 2.0]],
+            method="m",
+            backbone="b",
+            seed=0,
+            config={},
+        )
     with pytest.raises(ValueError, match="overwrite"):
-        write_results_json(tmp_path / "r.json", domains=DOMAINS, recall_at_1=R,
-                           method="m", backbone="b", seed=0, config={}, extra={"forgetting": 0})
+        write_results_json(
+            tmp_path / "r.json",
+            domains=DOMAINS,
+            recall_at_1=R,
+            method="m",
+            backbone="b",
+            seed=0,
+            config={},
+            extra={"forgetting": 0},
+        )
     assert not (tmp_path / "r.json").exists()
 
 

@@ -76,7 +76,9 @@ def test_batch_expansion_schedule(positives):
     assert s.batch_size == 30  # 80% active: no growth
 
 
-@pytest.mark.parametrize("kw,match", [({"limit": 8}, "below batch.start"), ({"rate": 0.5}, "rate"), ({"start": 1}, "at least 2")])
+@pytest.mark.parametrize(
+    "kw,match", [({"limit": 8}, "below batch.start"), ({"rate": 0.5}, "rate"), ({"start": 1}, "at least 2")]
+)
 def test_bad_batch_settings(positives, kw, match):
     with pytest.raises(ConfigError, match=match):
         BatchExpansion(PairBatchSampler(positives, 16, 0), **kw)

@@ -189,8 +189,15 @@ def test_spinning_scan_is_in_the_sensor_frame():
     x0, y0 = 100.0, 50.0
     wall = [x0, y0 + 20.1, 0.0, 1.0, 0.1, 4.0, 0.0, 3.0]  # yaw 90 deg: thin along world y
     pole = [x0 - 8.0, y0, 0.3, 0.0, 3.0]
-    pts = spinning_scan(spec, _prims(box=[wall], cylinder=[pole]), (x0, y0, math.pi / 2), np.random.default_rng(4),
-                        100.0, ray_scale=0.5, tilt_deg=0.0)
+    pts = spinning_scan(
+        spec,
+        _prims(box=[wall], cylinder=[pole]),
+        (x0, y0, math.pi / 2),
+        np.random.default_rng(4),
+        100.0,
+        ray_scale=0.5,
+        tilt_deg=0.0,
+    )
     ground = np.abs(pts[:, 2] + spec.height) < 1e-3
     assert ground.sum() > 100
     ahead = ~ground & (pts[:, 0] > 15)
@@ -205,8 +212,12 @@ def test_spinning_scan_is_in_the_sensor_frame():
 # --------------------------------------------------------------------------- push-broom sensor
 def _corridor(half: float, height: float = 8.0) -> Primitives:
     """Two long walls parallel to x at y = +-half."""
-    return _prims(box=[[0.0, half + 0.25, 1.0, 0.0, 60.0, 0.25, 0.0, height],
-                       [0.0, -half - 0.25, 1.0, 0.0, 60.0, 0.25, 0.0, height]])
+    return _prims(
+        box=[
+            [0.0, half + 0.25, 1.0, 0.0, 60.0, 0.25, 0.0, height],
+            [0.0, -half - 0.25, 1.0, 0.0, 60.0, 0.25, 0.0, height],
+        ]
+    )
 
 
 @pytest.mark.parametrize("heading", [0.0, 0.6, -2.4])
@@ -249,8 +260,9 @@ def test_pushbroom_range_limits():
     line_poses = np.column_stack([offsets, np.zeros(8), np.zeros(8)])
     margin = 6 * spec.noise
     # Walls beyond the scanner's 50 m are not seen.
-    pts = pushbroom_submap(spec, _corridor(spec.range + 10.0, height=200.0), line_poses, (0, 0, 0),
-                           np.random.default_rng(6), 1000.0)
+    pts = pushbroom_submap(
+        spec, _corridor(spec.range + 10.0, height=200.0), line_poses, (0, 0, 0), np.random.default_rng(6), 1000.0
+    )
     assert len(pts) and np.hypot(pts[:, 1], pts[:, 2]).max() <= spec.range + margin
     assert np.abs(pts[:, 2] + spec.height).max() < margin + 1e-3
     # max_range (the crop about the submap centre) caps a line's reach at max_range + submap_length / 2.
@@ -335,15 +347,17 @@ def test_river_gives_no_ground_returns(river, sensor, monkeypatch):
         if spec.kind == "spinning":
             pos, tangent, _ = world.route.frame(np.array([s0]))
             pose = (float(pos[0, 0]), float(pos[0, 1]), float(np.arctan2(tangent[0, 1], tangent[0, 0])))
-            pts = spinning_scan(spec, scene, pose, np.random.default_rng(9), 80.0, ray_scale=0.5, tilt_deg=0.0,
-                                water=water)
+            pts = spinning_scan(
+                spec, scene, pose, np.random.default_rng(9), 80.0, ray_scale=0.5, tilt_deg=0.0, water=water
+            )
         else:
             s = s0 + np.linspace(-10, 10, 16)
             pos, tangent, _ = world.route.frame(s)
             heading = np.arctan2(tangent[:, 1], tangent[:, 0])
             pose = (float(pos[8, 0]), float(pos[8, 1]), float(heading[8]))
-            pts = pushbroom_submap(spec, scene, np.column_stack([pos, heading]), pose, np.random.default_rng(9), 40.0,
-                                   water=water)
+            pts = pushbroom_submap(
+                spec, scene, np.column_stack([pos, heading]), pose, np.random.default_rng(9), 40.0, water=water
+            )
         label, hit_xy, ok = (np.concatenate(x) for x in zip(*seen))
         assert ok.sum() == len(pts)
         ground = ok & (label == GROUND)
@@ -357,8 +371,11 @@ def test_river_gives_no_ground_returns(river, sensor, monkeypatch):
     # The same, from the returned points alone (vehicle frame): ground points mapped back to the world
     # (against a band pulled in by 0.3 m, so range noise cannot carry a land point onto it).
     start, extent = world.water_arc
-    inner = replace(world, water_band=(world.water_band[0] + 0.3, world.water_band[1] - 0.3),
-                    water_arc=(start + 0.01, extent - 0.02))
+    inner = replace(
+        world,
+        water_band=(world.water_band[0] + 0.3, world.water_band[1] - 0.3),
+        water_arc=(start + 0.01, extent - 0.02),
+    )
     c, s_ = math.cos(pose[2]), math.sin(pose[2])
     xy = np.column_stack([pose[0] + pts[:, 0] * c - pts[:, 1] * s_, pose[1] + pts[:, 0] * s_ + pts[:, 1] * c])
     on_ground = np.abs(pts[:, 2] + spec.height) < 0.02

@@ -33,19 +33,36 @@ def _fake_bin(tmp_path):
 
 def _slurm_env(tmp_path, **kw):
     env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_")}
-    env.update(PATH=f"{_fake_bin(tmp_path)}:{env['PATH']}", FAKE_LOG=str(tmp_path / "srun.log"), SLURM_SUBMIT_DIR=str(REPO),
-               KDFPLUS_VENV=str(tmp_path / "no-venv"), KDFPLUS_OUTPUT=str(tmp_path / "out"), SLURM_JOB_ID="777", SLURM_NNODES="1")
+    env.update(
+        PATH=f"{_fake_bin(tmp_path)}:{env['PATH']}",
+        FAKE_LOG=str(tmp_path / "srun.log"),
+        SLURM_SUBMIT_DIR=str(REPO),
+        KDFPLUS_VENV=str(tmp_path / "no-venv"),
+        KDFPLUS_OUTPUT=str(tmp_path / "out"),
+        SLURM_JOB_ID="777",
+        SLURM_NNODES="1",
+    )
     env.update(kw)
     return env
 
 
 def test_train_sbatch_command_line(tmp_path):
     env = _slurm_env(tmp_path, SLURM_NTASKS_PER_NODE="2", SLURM_GPUS_ON_NODE="2", SLURM_NNODES="2")
-    proc = subprocess.run(["bash", str(REPO / "slurm" / "train.sbatch"), "method=kdf_plus", "seed=3"], env=env,
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        ["bash", str(REPO / "slurm" / "train.sbatch"), "method=kdf_plus", "seed=3"],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     args = (tmp_path / "srun.log").read_text().split("\n")
-    assert args[:5] == ["kdfplus-train", "trainer=gpu", "trainer.devices=2", "trainer.num_nodes=2", "trainer.enable_progress_bar=false"]
+    assert args[:5] == [
+        "kdfplus-train",
+        "trainer=gpu",
+        "trainer.devices=2",
+        "trainer.num_nodes=2",
+        "trainer.enable_progress_bar=false",
+    ]
     assert f"output.root={tmp_path / 'out'}" in args and args[-3:-1] == ["method=kdf_plus", "seed=3"]
 
 
@@ -58,11 +75,22 @@ def test_train_sbatch_fails_fast_on_task_gpu_mismatch(tmp_path):
 
 def test_sweep_array_command_line(tmp_path):
     env = _slurm_env(tmp_path, SLURM_ARRAY_JOB_ID="900", SLURM_ARRAY_TASK_ID="3")
-    proc = subprocess.run(["bash", str(REPO / "slurm" / "sweep_array.sbatch"), "kdf_plus", "--n-trials", "64"], env=env,
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        ["bash", str(REPO / "slurm" / "sweep_array.sbatch"), "kdf_plus", "--n-trials", "64"],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     args = (tmp_path / "srun.log").read_text().split("\n")
-    assert args[:6] == ["kdfplus-sweep", "worker", "kdf_plus", "--root", str(tmp_path / "out" / "sweeps" / "kdf_plus"), "--n-trials"]
+    assert args[:6] == [
+        "kdfplus-sweep",
+        "worker",
+        "kdf_plus",
+        "--root",
+        str(tmp_path / "out" / "sweeps" / "kdf_plus"),
+        "--n-trials",
+    ]
     assert "trainer=gpu" in args
 
 
@@ -99,8 +127,14 @@ def test_one_requeue_owner(monkeypatch):
     assert env.auto_requeue is False and not requeue_active()  # submitit requeues on its own
 
 
-COMMON = [*TINY, "trainer.limit_train_batches=4", "trainer.max_epochs=2", "protocol.stop_after=2",
-          "eval.untrained=false", "logger=none"]
+COMMON = [
+    *TINY,
+    "trainer.limit_train_batches=4",
+    "trainer.max_epochs=2",
+    "protocol.stop_after=2",
+    "eval.untrained=false",
+    "logger=none",
+]
 
 
 @pytest.fixture(scope="module")
@@ -110,15 +144,19 @@ def uninterrupted(compose_cfg, tiny_stores, data_root, tmp_path_factory):
     return run(compose_cfg(*COMMON, f"data.root={data_root}", f"output.root={tmp_path_factory.mktemp('ref')}"))
 
 
-@pytest.mark.parametrize("fault, checkpoint", [
-    ("train_step:6:USR1", "hpc_ckpt_requeue.ckpt"),  # mid-epoch: a checkpoint between batches, then the requeue
-    ("train_step:4:USR1", None),  # an epoch's last batch: the epoch-end last.ckpt serves, requeue at the next batch
-    ("evaluate:1:USR1", None),  # outside training: requeue at once, resume from the protocol's checkpoints
-    ("train_step:6:TERM", "hpc_ckpt_sigterm.ckpt"),
-    ("train_step:4:TERM", None),  # after an epoch's last batch: no checkpoint that would miss the epoch end
-])
-def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(uninterrupted, data_root, tmp_path,
-                                                                           fault, checkpoint):
+@pytest.mark.parametrize(
+    "fault, checkpoint",
+    [
+        ("train_step:6:USR1", "hpc_ckpt_requeue.ckpt"),  # mid-epoch: a checkpoint between batches, then the requeue
+        ("train_step:4:USR1", None),  # an epoch's last batch: the epoch-end last.ckpt serves, requeue at the next batch
+        ("evaluate:1:USR1", None),  # outside training: requeue at once, resume from the protocol's checkpoints
+        ("train_step:6:TERM", "hpc_ckpt_sigterm.ckpt"),
+        ("train_step:4:TERM", None),  # after an epoch's last batch: no checkpoint that would miss the epoch end
+    ],
+)
+def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(
+    uninterrupted, data_root, tmp_path, fault, checkpoint
+):
     common = [*COMMON, f"data.root={data_root}"]
     ref = uninterrupted
 
@@ -128,9 +166,20 @@ def test_preemption_signal_leaves_a_checkpoint_and_the_rerun_ends_the_same(unint
     (bin_dir / "scontrol").write_text('#!/usr/bin/env bash\necho "$@" >> "$FAKE_LOG"\nkill -9 "$PPID"\n')
     (bin_dir / "scontrol").chmod(0o755)
     env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_")}
-    env.update(PATH=f"{bin_dir}:{env['PATH']}", FAKE_LOG=str(tmp_path / "scontrol.log"), WANDB_MODE="disabled",
-               SLURM_JOB_ID="4242", SLURM_NTASKS="1", SLURM_NTASKS_PER_NODE="1", SLURM_JOB_NAME="kdfplus", SLURM_NNODES="1",
-               SLURM_NODEID="0", SLURM_PROCID="0", SLURM_LOCALID="0", SLURM_NODELIST="node1")
+    env.update(
+        PATH=f"{bin_dir}:{env['PATH']}",
+        FAKE_LOG=str(tmp_path / "scontrol.log"),
+        WANDB_MODE="disabled",
+        SLURM_JOB_ID="4242",
+        SLURM_NTASKS="1",
+        SLURM_NTASKS_PER_NODE="1",
+        SLURM_JOB_NAME="kdfplus",
+        SLURM_NNODES="1",
+        SLURM_NODEID="0",
+        SLURM_PROCID="0",
+        SLURM_LOCALID="0",
+        SLURM_NODELIST="node1",
+    )
     cmd = [str(Path(sys.executable).with_name("kdfplus-train")), *common, f"output.root={tmp_path / 'slurm'}"]
     first = subprocess.run(cmd, env={**env, "KDFPLUS_FAULT": fault}, capture_output=True, text=True, timeout=300)
     if fault.endswith("USR1"):  # the warning requeues; the fake scontrol stops the job as SLURM would
@@ -155,22 +204,26 @@ def test_wandb_sync_uploads_each_runs_restart_pieces_together_oldest_first(tmp_p
     bin_dir.mkdir()
     (bin_dir / "wandb").write_text('#!/usr/bin/env bash\necho "$@" >> "$FAKE_LOG"\n')
     (bin_dir / "wandb").chmod(0o755)
-    pieces = {"a/wandb": ["offline-run-20261216_110000-abc", "offline-run-20261216_100000-abc"],
-              "b/wandb": ["offline-run-20261216_090000-xyz"]}
+    pieces = {
+        "a/wandb": ["offline-run-20261216_110000-abc", "offline-run-20261216_100000-abc"],
+        "b/wandb": ["offline-run-20261216_090000-xyz"],
+    }
     for folder, names in pieces.items():
         for name in names:
             (tmp_path / "out" / folder / name).mkdir(parents=True)
     env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "FAKE_LOG": str(tmp_path / "wandb.log")}
-    proc = subprocess.run(["bash", str(REPO / "slurm" / "wandb_sync.sh"), str(tmp_path / "out")], env=env,
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        ["bash", str(REPO / "slurm" / "wandb_sync.sh"), str(tmp_path / "out")], env=env, capture_output=True, text=True
+    )
     assert proc.returncode == 0, proc.stderr
     a = tmp_path / "out" / "a" / "wandb"
     assert (tmp_path / "wandb.log").read_text().splitlines() == [
         f"sync --id abc {a / 'offline-run-20261216_100000-abc'} {a / 'offline-run-20261216_110000-abc'}",
         f"sync --id xyz {tmp_path / 'out' / 'b' / 'wandb' / 'offline-run-20261216_090000-xyz'}",
     ]
-    empty = subprocess.run(["bash", str(REPO / "slurm" / "wandb_sync.sh"), str(tmp_path / "none")], env=env,
-                           capture_output=True, text=True)
+    empty = subprocess.run(
+        ["bash", str(REPO / "slurm" / "wandb_sync.sh"), str(tmp_path / "none")], env=env, capture_output=True, text=True
+    )
     assert empty.returncode == 0 and "no offline wandb runs" in empty.stdout
 
 
@@ -205,8 +258,9 @@ def test_a_failed_requeue_is_reported_and_never_raises(monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("method", ["kdf_plus", "ccl"])  # experience replay of pairs, CCL's replay of single clouds
-def test_sigterm_mid_epoch_with_a_replay_memory_resumes_to_the_same_numbers(compose_cfg, tiny_stores, data_root,
-                                                                            tmp_path, method):
+def test_sigterm_mid_epoch_with_a_replay_memory_resumes_to_the_same_numbers(
+    compose_cfg, tiny_stores, data_root, tmp_path, method
+):
     """Steps 9-16 are domain 2's, the first with a memory: step 10 stops it mid-epoch, with the memory
     loader beside the current one. The memory batches follow the current sampler's restored plan, so the
     rerun ends on the same numbers, and Lightning has no cause to warn that a loader is not resumable."""
@@ -217,8 +271,9 @@ def test_sigterm_mid_epoch_with_a_replay_memory_resumes_to_the_same_numbers(comp
     env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_")}
     env["WANDB_MODE"] = "disabled"
     cmd = [str(Path(sys.executable).with_name("kdfplus-train")), *common, f"output.root={tmp_path / 'run'}"]
-    first = subprocess.run(cmd, env={**env, "KDFPLUS_FAULT": "train_step:10:TERM"}, capture_output=True, text=True,
-                           timeout=300)
+    first = subprocess.run(
+        cmd, env={**env, "KDFPLUS_FAULT": "train_step:10:TERM"}, capture_output=True, text=True, timeout=300
+    )
     assert first.returncode == 143, first.stdout[-2000:] + first.stderr[-2000:]
     (run_dir,) = (tmp_path / "run").glob(f"{method}-*")
     assert [p.parent.name for p in (run_dir / "domains").glob("*/hpc_ckpt_sigterm.ckpt")] == ["1_dcc_like"]

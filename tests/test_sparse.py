@@ -159,8 +159,11 @@ def test_gather_matmul_scatter_backward_passes_gradcheck():
     feats = torch.randn(7, 3, dtype=torch.float64, generator=g, requires_grad=True)
     weight = torch.randn(4, 3, 2, dtype=torch.float64, generator=g, requires_grad=True)
     # Offsets with repeated input and output rows, one offset unused: index_add_ must sum them.
-    pairs = [(0, torch.tensor([0, 1, 1, 6]), torch.tensor([2, 2, 0, 4])), (2, torch.tensor([3, 5]), torch.tensor([1, 1])),
-             (3, torch.tensor([4]), torch.tensor([0]))]
+    pairs = [
+        (0, torch.tensor([0, 1, 1, 6]), torch.tensor([2, 2, 0, 4])),
+        (2, torch.tensor([3, 5]), torch.tensor([1, 1])),
+        (3, torch.tensor([4]), torch.tensor([0])),
+    ]
     assert torch.autograd.gradcheck(lambda f, w: gather_matmul_scatter(f, w, pairs, 5), (feats, weight))
 
 
@@ -197,8 +200,9 @@ def test_neighbour_table_matches_a_dictionary_lookup(stride, kernel):
     table = neighbour_table(manager, stride, kernel)
     row = {tuple(c): i for i, c in enumerate(coords.tolist())}
     offsets = (kernel_offsets(kernel) * stride).tolist()
-    expected = torch.tensor([[row.get((c[0], c[1] + d[0], c[2] + d[1], c[3] + d[2]), -1) for c in coords.tolist()]
-                             for d in offsets])
+    expected = torch.tensor(
+        [[row.get((c[0], c[1] + d[0], c[2] + d[1], c[3] + d[2]), -1) for c in coords.tolist()] for d in offsets]
+    )
     assert torch.equal(table, expected)
     assert (table >= 0).sum() > len(coords) or kernel == 1  # neighbours besides each voxel itself
 

@@ -106,8 +106,13 @@ def test_missing_file_and_wrong_shape_are_reported(tmp_path):
 def test_domain_without_positives_is_rejected(tmp_path):
     far_apart = np.stack([np.arange(30) * 100.0, np.zeros(30)], 1)
     with pytest.raises(DataError, match="no training cloud has a positive"):
-        _write_small_store(tmp_path / "toy", positions=far_apart, runs=np.repeat([0, 1], 15),
-                           train_mask=np.ones(30, bool), query_mask=np.ones(30, bool))
+        _write_small_store(
+            tmp_path / "toy",
+            positions=far_apart,
+            runs=np.repeat([0, 1], 15),
+            train_mask=np.ones(30, bool),
+            query_mask=np.ones(30, bool),
+        )
 
 
 def test_bad_thresholds_are_config_errors(tmp_path):

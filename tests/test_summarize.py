@@ -6,13 +6,27 @@ from kdfplus_pl.summarize import main, table, trim
 
 
 def _result(method, seed, mr, f):
-    return {"domains": ["a", "b"], "recall_at_1": [[50.0 + seed, None], [40.0, 60.0]], "mean_recall_at_1": mr,
-            "forgetting": f, "forgetting_common": f, "method": method, "backbone": "pnv", "seed": seed,
-            "config": {"trainer": {"max_epochs": 8}, "data": {"preset": "default", "preprocess": {"num_points": 512}}}}
+    return {
+        "domains": ["a", "b"],
+        "recall_at_1": [[50.0 + seed, None], [40.0, 60.0]],
+        "mean_recall_at_1": mr,
+        "forgetting": f,
+        "forgetting_common": f,
+        "method": method,
+        "backbone": "pnv",
+        "seed": seed,
+        "config": {"trainer": {"max_epochs": 8}, "data": {"preset": "default", "preprocess": {"num_points": 512}}},
+    }
 
 
 def test_table_mean_and_std_over_seeds():
-    rows = table([trim(_result("kdf_plus", 0, 50.0, 1.0)), trim(_result("kdf_plus", 1, 52.0, 3.0)), trim(_result("finetune", 0, 40.0, 9.0))])
+    rows = table(
+        [
+            trim(_result("kdf_plus", 0, 50.0, 1.0)),
+            trim(_result("kdf_plus", 1, 52.0, 3.0)),
+            trim(_result("finetune", 0, 40.0, 9.0)),
+        ]
+    )
     assert "| kdf_plus | pnv | 2 | 51.00 ± 1.41 | 2.00 ± 1.41 |" in rows
     assert "| finetune | pnv | 1 | 40.00 | 9.00 |" in rows
     assert "50.50 ± 0.71 / 60.00" in rows  # R@1 right after training on each domain
@@ -48,9 +62,15 @@ def test_tag_keeps_variants_of_one_preset_apart(tmp_path, capsys):
 
 def test_paper_layout_bold_best_csv_and_figures(tmp_path, capsys):
     files = []
-    for i, (m, b, mr, f) in enumerate([("kdf_plus", "pnv", 60.0, 1.0), ("finetune", "pnv", 50.0, 8.0),
-                                       ("kdf_plus", "mink", 70.0, 2.0), ("finetune", "mink", 72.0, 9.0),
-                                       ("lwf", "pnv", 66.0, 0.5)]):
+    for i, (m, b, mr, f) in enumerate(
+        [
+            ("kdf_plus", "pnv", 60.0, 1.0),
+            ("finetune", "pnv", 50.0, 8.0),
+            ("kdf_plus", "mink", 70.0, 2.0),
+            ("finetune", "mink", 72.0, 9.0),
+            ("lwf", "pnv", 66.0, 0.5),
+        ]
+    ):
         r = _result(m, 0, mr, f)
         r["backbone"] = b
         p = tmp_path / f"r{i}.json"
@@ -100,9 +120,13 @@ def test_missing_or_foreign_files_are_named(tmp_path, capsys):
     del partial["method"]
     (tmp_path / "partial.json").write_text(json.dumps(partial))
     (tmp_path / "run_folder").mkdir()
-    for bad, says in [("missing/results.json", "does not exist"), ("broken.json", "is not a results.json"),
-                      ("other.json", "holds no recall_at_1"), ("partial.json", "lacks method"),
-                      ("run_folder", "cannot be read")]:
+    for bad, says in [
+        ("missing/results.json", "does not exist"),
+        ("broken.json", "is not a results.json"),
+        ("other.json", "holds no recall_at_1"),
+        ("partial.json", "lacks method"),
+        ("run_folder", "cannot be read"),
+    ]:
         with pytest.raises(SystemExit) as exit_info:
             main([str(good), str(tmp_path / bad)])
         assert exit_info.value.code == 2
@@ -111,9 +135,17 @@ def test_missing_or_foreign_files_are_named(tmp_path, capsys):
 
 
 def test_split_val_tabulates_the_validation_figures_and_collect_keeps_them(tmp_path, capsys):
-    with_val = {**_result("kdf", 0, 45.0, 4.0),
-                "val": {"recall_at_1": [[70.0, None], [61.0, 80.0]], "mean_recall_at_1": 70.5, "forgetting": 9.0,
-                        "forgetting_common": 9.0, "untrained_recall_at_1": [20.0, 30.0], "mean_recall_at_1_curve": [1]}}
+    with_val = {
+        **_result("kdf", 0, 45.0, 4.0),
+        "val": {
+            "recall_at_1": [[70.0, None], [61.0, 80.0]],
+            "mean_recall_at_1": 70.5,
+            "forgetting": 9.0,
+            "forgetting_common": 9.0,
+            "untrained_recall_at_1": [20.0, 30.0],
+            "mean_recall_at_1_curve": [1],
+        },
+    }
     src = tmp_path / "results.json"
     src.write_text(json.dumps(with_val))
     main([str(src), "--collect", str(tmp_path / "kept"), "--split", "val"])
@@ -131,12 +163,19 @@ def test_split_val_tabulates_the_validation_figures_and_collect_keeps_them(tmp_p
 
 def test_a_paired_comparison_that_mixes_machines_or_commits_is_warned_about(tmp_path, capsys):
     amd = {"cpu": "AMD EPYC", "torch_threads": 1}
-    rows = [("finetune", 0, amd, "a" * 40), ("kdf", 0, amd, "a" * 40), ("kdf", 1, amd, "a" * 40),
-            ("finetune", 1, {"cpu": "Intel Xeon", "torch_threads": 1}, "a" * 40), ("lwf", 1, amd, "b" * 40)]
+    rows = [
+        ("finetune", 0, amd, "a" * 40),
+        ("kdf", 0, amd, "a" * 40),
+        ("kdf", 1, amd, "a" * 40),
+        ("finetune", 1, {"cpu": "Intel Xeon", "torch_threads": 1}, "a" * 40),
+        ("lwf", 1, amd, "b" * 40),
+    ]
     files = []
     for k, (method, seed, machine, commit) in enumerate(rows):
         files.append(tmp_path / f"{k}.json")
-        files[-1].write_text(json.dumps({**_result(method, seed, 50.0, 1.0), "machine": machine, "code_commit": commit}))
+        files[-1].write_text(
+            json.dumps({**_result(method, seed, 50.0, 1.0), "machine": machine, "code_commit": commit})
+        )
     main([str(f) for f in files])
     err = capsys.readouterr().err
     assert "pnv seed 1 mixes machines or commits" in err and "Intel Xeon" in err and "bbbbbbbbbbbb" in err

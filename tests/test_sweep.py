@@ -23,16 +23,33 @@ optuna.logging.set_verbosity(optuna.logging.WARNING)
 
 def _spec(tmp_path, params, overrides, name="t", directions=("maximize",), objectives=("val.mean_recall_at_1",)):
     path = tmp_path / f"{name}.yaml"
-    path.write_text(yaml.safe_dump({"study_name": name, "objectives": list(objectives), "directions": list(directions),
-                                    "sampler": {"name": "random", "seed": 0}, "overrides": overrides, "params": params}))
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "study_name": name,
+                "objectives": list(objectives),
+                "directions": list(directions),
+                "sampler": {"name": "random", "seed": 0},
+                "overrides": overrides,
+                "params": params,
+            }
+        )
+    )
     return path
 
 
 def test_search_space_syntax():
     import optuna.distributions as D
 
-    space = sweep.parse_space({"a": "tag(log, interval(0.005, 0.5))", "b": "interval(0.0, 0.4)",
-                               "c": "choice(1, 2, 4)", "d": "range(1, 4)", "e": "int(interval(1, 5))"})
+    space = sweep.parse_space(
+        {
+            "a": "tag(log, interval(0.005, 0.5))",
+            "b": "interval(0.0, 0.4)",
+            "c": "choice(1, 2, 4)",
+            "d": "range(1, 4)",
+            "e": "int(interval(1, 5))",
+        }
+    )
     assert space["a"] == D.FloatDistribution(0.005, 0.5, log=True)
     assert space["b"] == D.FloatDistribution(0.0, 0.4)
     assert space["c"] == D.CategoricalDistribution([1, 2, 4]) and space["d"] == D.CategoricalDistribution([1, 2, 3])
@@ -47,10 +64,15 @@ def test_shipped_specs_load():
 
 
 def test_local_sweep_three_trials_kdf_plus(tmp_path, data_root, tiny_stores):
-    path = _spec(tmp_path, {"method.rehearsal.weight": "tag(log, interval(0.005, 0.5))",
-                            "method.rehearsal.margin": "interval(0.0, 0.4)",
-                            "method.loss_head.lr_scale": "tag(log, interval(0.1, 2.0))"},
-                 ["method=kdf_plus", "method.memory.num_pairs=16", "protocol.stop_after=2", "eval.untrained=false"])
+    path = _spec(
+        tmp_path,
+        {
+            "method.rehearsal.weight": "tag(log, interval(0.005, 0.5))",
+            "method.rehearsal.margin": "interval(0.0, 0.4)",
+            "method.loss_head.lr_scale": "tag(log, interval(0.1, 2.0))",
+        },
+        ["method=kdf_plus", "method.memory.num_pairs=16", "protocol.stop_after=2", "eval.untrained=false"],
+    )
     spec = sweep.load_spec(str(path))
     storage = sweep.storage_for(spec, None, tmp_path / "sweep")
     ran = sweep.worker(spec, storage, tmp_path / "sweep", [*TINY, f"data.root={data_root}"], n_trials=3)
@@ -72,7 +94,9 @@ def test_local_sweep_three_trials_kdf_plus(tmp_path, data_root, tiny_stores):
         assert res["config"]["sweep"] == {"study": "t", "trial": t.number}
         # The objectives a spec may name are exactly a run's numeric results (the seed is a setting).
         numeric = {k for k, v in res.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        numeric |= {f"val.{k}" for k, v in res["val"].items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        numeric |= {
+            f"val.{k}" for k, v in res["val"].items() if isinstance(v, (int, float)) and not isinstance(v, bool)
+        }
         assert numeric - {"seed", "generator_version"} == set(sweep.OBJECTIVE_KEYS)  # settings, not results
     out = sweep.summary(spec, storage, tmp_path / "sweep", None)
     assert out["best"] and all(Path(p).exists() for p in out["plots"])
@@ -85,8 +109,18 @@ def test_local_sweep_three_trials_kdf_plus(tmp_path, data_root, tiny_stores):
 
 def _worker_cmd(path, tmp_path, data_root, *extra):
     exe = Path(sys.executable).with_name("kdfplus-sweep")
-    return [str(exe), "worker", str(path), "--storage", str(tmp_path / "study.journal"), "--root", str(tmp_path / "sweep"),
-            *extra, *TINY, f"data.root={data_root}"]
+    return [
+        str(exe),
+        "worker",
+        str(path),
+        "--storage",
+        str(tmp_path / "study.journal"),
+        "--root",
+        str(tmp_path / "sweep"),
+        *extra,
+        *TINY,
+        f"data.root={data_root}",
+    ]
 
 
 def _env(**kw):
@@ -94,9 +128,19 @@ def _env(**kw):
 
 
 def test_two_workers_on_one_journal_then_a_killed_worker_finishes_its_trial(tmp_path, data_root, tiny_stores):
-    path = _spec(tmp_path, {"optim.lr": "tag(log, interval(1e-5, 1e-3))"}, ["protocol.stop_after=1", "eval.untrained=false"])
-    procs = [subprocess.Popen(_worker_cmd(path, tmp_path, data_root, "--n-trials", "4"), env=_env(KDFPLUS_WORKER_ID=f"w{i}"),
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    path = _spec(
+        tmp_path, {"optim.lr": "tag(log, interval(1e-5, 1e-3))"}, ["protocol.stop_after=1", "eval.untrained=false"]
+    )
+    procs = [
+        subprocess.Popen(
+            _worker_cmd(path, tmp_path, data_root, "--n-trials", "4"),
+            env=_env(KDFPLUS_WORKER_ID=f"w{i}"),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
     logs = [p.communicate(timeout=300)[0] for p in procs]
     assert all(p.returncode == 0 for p in procs), logs
     spec = sweep.load_spec(str(path))
@@ -108,13 +152,23 @@ def test_two_workers_on_one_journal_then_a_killed_worker_finishes_its_trial(tmp_
     assert {t.user_attrs["worker"] for t in trials} <= {"w0", "w1"}
 
     # A worker killed mid-trial, restarted under the same id, finishes that same trial.
-    killed = subprocess.run(_worker_cmd(path, tmp_path, data_root, "--n-trials", "5"), capture_output=True, text=True,
-                            env=_env(KDFPLUS_WORKER_ID="w9", KDFPLUS_FAULT="train_step:2"), timeout=300)
+    killed = subprocess.run(
+        _worker_cmd(path, tmp_path, data_root, "--n-trials", "5"),
+        capture_output=True,
+        text=True,
+        env=_env(KDFPLUS_WORKER_ID="w9", KDFPLUS_FAULT="train_step:2"),
+        timeout=300,
+    )
     assert killed.returncode == -9
     running = sweep.open_study(spec, storage).get_trials(states=(TrialState.RUNNING,))
     assert [t.number for t in running] == [4]
-    again = subprocess.run(_worker_cmd(path, tmp_path, data_root, "--n-trials", "5"), capture_output=True, text=True,
-                           env=_env(KDFPLUS_WORKER_ID="w9"), timeout=300)
+    again = subprocess.run(
+        _worker_cmd(path, tmp_path, data_root, "--n-trials", "5"),
+        capture_output=True,
+        text=True,
+        env=_env(KDFPLUS_WORKER_ID="w9"),
+        timeout=300,
+    )
     assert again.returncode == 0, again.stdout + again.stderr
     assert "resuming trial 4" in again.stdout
     final = sweep.open_study(spec, storage).get_trials()
@@ -140,8 +194,15 @@ def test_reap_fails_stale_trials_and_reenqueues_their_params(tmp_path):
     assert len(waiting) == 1 and waiting[0].system_attrs["fixed_params"] == stale.params  # asked next
 
 
-@pytest.mark.parametrize("overrides", [["trainer.devices=2"], ["trainer.devices=[0,1]"], ["+trainer.num_nodes=2"],
-                                       ["trainer.accelerator=gpu", "trainer.devices=auto"]])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["trainer.devices=2"],
+        ["trainer.devices=[0,1]"],
+        ["+trainer.num_nodes=2"],
+        ["trainer.accelerator=gpu", "trainer.devices=auto"],
+    ],
+)
 def test_a_worker_refuses_several_devices_before_any_trial(tmp_path, monkeypatch, overrides):
     path = _spec(tmp_path, {"optim.lr": "interval(0.1, 0.2)"}, [])
     spec = sweep.load_spec(str(path))
@@ -397,15 +458,20 @@ def test_spec_mistakes_are_config_errors_naming_the_file_and_the_key(tmp_path, t
 def test_integer_intervals(tmp_path):
     import optuna.distributions as D
 
-    space = sweep.parse_space({"a": "tag(int, interval(1, 8))", "b": "tag(int, log, interval(1, 64))",
-                               "c": "int(tag(log, interval(2, 32)))"})
-    assert space == {"a": D.IntDistribution(1, 8), "b": D.IntDistribution(1, 64, log=True),
-                     "c": D.IntDistribution(2, 32, log=True)}
+    space = sweep.parse_space(
+        {"a": "tag(int, interval(1, 8))", "b": "tag(int, log, interval(1, 64))", "c": "int(tag(log, interval(2, 32)))"}
+    )
+    assert space == {
+        "a": D.IntDistribution(1, 8),
+        "b": D.IntDistribution(1, 64, log=True),
+        "c": D.IntDistribution(2, 32, log=True),
+    }
     with pytest.raises(ConfigError, match="whole bounds"):
         sweep.parse_space({"a": "tag(int, interval(1.5, 4))"})
     # A sampled integer reaches the trial's config as an integer.
-    spec = sweep.load_spec(str(_spec(tmp_path, {"method.memory.num_pairs": "tag(int, interval(8, 32))"},
-                                     ["method=kdf_plus"])))
+    spec = sweep.load_spec(
+        str(_spec(tmp_path, {"method.memory.num_pairs": "tag(int, interval(8, 32))"}, ["method=kdf_plus"]))
+    )
     trial = sweep.open_study(spec, sweep.storage_for(spec, None, tmp_path / "s")).ask(spec["space"])
     cfg = sweep.preflight(spec, [], tmp_path / "s")
     assert cfg.method.memory.num_pairs == 8 and isinstance(cfg.method.memory.num_pairs, int)
@@ -439,6 +505,9 @@ def test_a_test_objective_prunes_on_test_and_a_val_study_needs_the_validation_sp
     assert sweep.pruning_split(spec) == "test"
     spec, _, root = _simple(tmp_path)
     assert sweep.pruning_split(spec) == "val"
-    for override, says in (("eval.split=test", "eval.split=test"), ("data.validation.fraction=0", "validation.fraction=0")):
+    for override, says in (
+        ("eval.split=test", "eval.split=test"),
+        ("data.validation.fraction=0", "validation.fraction=0"),
+    ):
         with pytest.raises(ConfigError, match=re.escape(says)):
             sweep.preflight(spec, [override], root)

@@ -149,8 +149,13 @@ def test_traversals_differ_in_lateral_offset(built):
 def test_reverse_pieces_spread_the_reverse_share_round_the_loop():
     """reverse_pieces=k: the reversed share of the loop lies in k separate stretches, about L/k apart,
     together as long as one stretch of reverse_fraction; k=1 is the single stretch (every pose equal)."""
-    kw = {"traversals": 4, "scans_per_traversal": 400, "route_length": 1000.0, "reverse_every": 4,
-          "reverse_fraction": 0.2}
+    kw = {
+        "traversals": 4,
+        "scans_per_traversal": 400,
+        "route_length": 1000.0,
+        "reverse_every": 4,
+        "reverse_fraction": 0.2,
+    }
     one = SyntheticSource("campus", "ouster64", seed=3, **kw)
     four = SyntheticSource("campus", "ouster64", seed=3, reverse_pieces=4, **kw)
     world = one.world()
@@ -212,8 +217,13 @@ def test_pushbroom_lines_follow_the_road(monkeypatch):
     assert len(wrap)
     s_scan = np.array([s[wrap[0]] - 0.2, s[wrap[0]] + 0.2, 50.0])
     pos, tangent, normal = world.route.frame(s_scan)
-    traj = {"s": s_scan, "position": pos - 1.75 * normal, "heading": np.arctan2(tangent[:, 1], tangent[:, 0]),
-            "lateral": np.full(3, -1.75), "reversed": np.array([False, True, False])}
+    traj = {
+        "s": s_scan,
+        "position": pos - 1.75 * normal,
+        "heading": np.arctan2(tangent[:, 1], tangent[:, 0]),
+        "lateral": np.full(3, -1.75),
+        "reversed": np.array([False, True, False]),
+    }
     traj["heading"][1] += math.pi
     seen = []
     real = synthetic.pushbroom_submap
@@ -256,7 +266,9 @@ def test_scene_changes_between_traversals(built):
     # ...while buildings, walls and small objects mostly stay.
     assert present(static, a).mean() > 0.8 and present(static, b).mean() > 0.8
     # Crowns change size and porosity with the season.
-    assert not np.allclose(a.crown[: min(len(a.crown), len(b.crown)), 3:], b.crown[: min(len(a.crown), len(b.crown)), 3:])
+    assert not np.allclose(
+        a.crown[: min(len(a.crown), len(b.crown)), 3:], b.crown[: min(len(a.crown), len(b.crown)), 3:]
+    )
 
 
 def test_no_scene_change_gives_the_same_scene(built):
@@ -275,12 +287,20 @@ def test_store_written_from_the_arrays_validates(built, which, tmp_path):
     if which == "built":
         src, arrays = built
     else:
-        src = SyntheticSource("riverside", "ouster64", seed=3, preset="tiny", scans_per_traversal=12,
-                              route_length=200.0)
+        src = SyntheticSource(
+            "riverside", "ouster64", seed=3, preset="tiny", scans_per_traversal=12, route_length=200.0
+        )
         arrays = src.build(PRE)
     root = tmp_path / "store"
-    store = DomainStore.write(root, name="synthetic_test", thresholds=Thresholds(10.0, 50.0, 25.0),
-                              source=src.describe(), preprocess=vars(PRE), fingerprint=src.fingerprint(), **arrays)
+    store = DomainStore.write(
+        root,
+        name="synthetic_test",
+        thresholds=Thresholds(10.0, 50.0, 25.0),
+        source=src.describe(),
+        preprocess=vars(PRE),
+        fingerprint=src.fingerprint(),
+        **arrays,
+    )
     opened = DomainStore.open(root)
     opened.validate()
     assert opened.num_points == PRE.num_points and len(opened.clouds) == len(arrays["clouds"])
@@ -292,15 +312,18 @@ def test_store_written_from_the_arrays_validates(built, which, tmp_path):
 
 
 # --------------------------------------------------------------------------- config errors
-@pytest.mark.parametrize("kwargs, message", [
-    ({"world": "moon", "sensor": "sick"}, "world='moon'"),
-    ({"world": "campus", "sensor": "lidar9"}, "sensor='lidar9'"),
-    ({"world": "campus", "sensor": "sick", "preset": "huge"}, "preset='huge'"),
-    ({"world": "campus", "sensor": "sick", "warp_speed": 2}, "warp_speed"),
-    ({"world": "campus", "sensor": "sick", "traversals": 1}, "traversals must be >= 2"),
-    ({"world": "campus", "sensor": "sick", "scans_per_traversal": 3}, "scans_per_traversal must be >= 8"),
-    ({"world": "campus", "sensor": "sick", "reverse_fraction": 1.5}, "reverse_fraction"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"world": "moon", "sensor": "sick"}, "world='moon'"),
+        ({"world": "campus", "sensor": "lidar9"}, "sensor='lidar9'"),
+        ({"world": "campus", "sensor": "sick", "preset": "huge"}, "preset='huge'"),
+        ({"world": "campus", "sensor": "sick", "warp_speed": 2}, "warp_speed"),
+        ({"world": "campus", "sensor": "sick", "traversals": 1}, "traversals must be >= 2"),
+        ({"world": "campus", "sensor": "sick", "scans_per_traversal": 3}, "scans_per_traversal must be >= 8"),
+        ({"world": "campus", "sensor": "sick", "reverse_fraction": 1.5}, "reverse_fraction"),
+    ],
+)
 def test_config_errors_name_the_value(kwargs, message):
     with pytest.raises(ConfigError, match=message):
         SyntheticSource(**kwargs)

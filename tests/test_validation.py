@@ -35,8 +35,12 @@ MULTI = {"kind": "multi_session", "groups": ["all"]}
 def _line(runs: int = 3, places: int = 100, step: float = 8.0, seed: int = 0):
     """``runs`` traversals of one straight route, a test region [300, 400] m held out of training."""
     rng = np.random.default_rng(seed)
-    pos = np.concatenate([np.column_stack([np.arange(places) * step, np.zeros(places)]) + rng.normal(0, 1, (places, 2))
-                          for _ in range(runs)])
+    pos = np.concatenate(
+        [
+            np.column_stack([np.arange(places) * step, np.zeros(places)]) + rng.normal(0, 1, (places, 2))
+            for _ in range(runs)
+        ]
+    )
     run = np.repeat(np.arange(runs), places)
     train = ~((pos[:, 0] > 300) & (pos[:, 0] < 400))
     return pos, run, np.zeros(len(pos)), train
@@ -162,8 +166,14 @@ def test_oxford_layout_validation(compose_cfg, tmp_path):
 
 def test_inhouse_layout_validation_comes_from_training_runs_only(compose_cfg, tmp_path):
     info = write_pnv_benchmark(tmp_path / "inhouse_datasets", runs=2, places=80, points=POINTS, layout="inhouse")
-    d = _domain(compose_cfg, "inhouse", root=str(tmp_path), test_regions=info["test_regions"],
-                region_half_width=info["region_half_width"], points_per_submap=POINTS)
+    d = _domain(
+        compose_cfg,
+        "inhouse",
+        root=str(tmp_path),
+        test_regions=info["test_regions"],
+        region_half_width=info["region_half_width"],
+        points_per_submap=POINTS,
+    )
     store = _prepare(d, tmp_path / "stores")
     _check_store(store, _multi)
     business = {k for k, r in enumerate(sorted(info["runs"])) if r.startswith("business")}
@@ -206,14 +216,16 @@ def test_validation_settings_are_part_of_the_store_fingerprint(compose_cfg, tmp_
     d = _domain(compose_cfg, "dcc", root=str(tmp_path), test_sequences=["02"])
     roots = set()
     for validation in ({"fraction": 0.1}, {"fraction": 0.2}, {"fraction": 0.1, "seed": 1}):
-        store = prepare_domain(d, {"root": str(tmp_path / "s"), "preprocess": {"num_points": POINTS},
-                                   "validation": validation})
+        store = prepare_domain(
+            d, {"root": str(tmp_path / "s"), "preprocess": {"num_points": POINTS}, "validation": validation}
+        )
         roots.add(store.root)
         assert store.manifest["validation"]["spec"] == {**ValidationSpec().describe(), **validation}
     assert len(roots) == 3
     # A domain's own validation block overrides the data-wide one.
-    own = prepare_domain({**d, "validation": {"fraction": 0.2}}, {"root": str(tmp_path / "s"),
-                                                               "preprocess": {"num_points": POINTS}})
+    own = prepare_domain(
+        {**d, "validation": {"fraction": 0.2}}, {"root": str(tmp_path / "s"), "preprocess": {"num_points": POINTS}}
+    )
     assert own.manifest["validation"]["spec"]["fraction"] == 0.2 and own.root in roots
 
 
@@ -241,8 +253,9 @@ def test_a_store_without_a_split_says_how_to_get_one(compose_cfg, tiny_stores, t
 
     write_mulran(tmp_path / "MulRan", sequences=("01", "02"), frames=40)
     d = _domain(compose_cfg, "dcc", root=str(tmp_path), test_sequences=["02"])
-    store = prepare_domain(d, {"root": str(tmp_path / "s"), "preprocess": {"num_points": POINTS},
-                               "validation": {"fraction": 0}})
+    store = prepare_domain(
+        d, {"root": str(tmp_path / "s"), "preprocess": {"num_points": POINTS}, "validation": {"fraction": 0}}
+    )
     assert not store.has_validation
     with pytest.raises(DataError, match=r"no validation split.*data\.validation\.fraction"):
         store.split("val")

@@ -63,14 +63,23 @@ def test_a_failed_run_finishes_its_wandb_run_as_failed(compose_cfg, tiny_stores,
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
     exit_codes = []
     real_finish = wandb.finish
-    monkeypatch.setattr(wandb, "finish", lambda exit_code=None, **k: (exit_codes.append(exit_code), real_finish(exit_code=exit_code, **k)))
+    monkeypatch.setattr(
+        wandb,
+        "finish",
+        lambda exit_code=None, **k: (exit_codes.append(exit_code), real_finish(exit_code=exit_code, **k)),
+    )
 
     def broken(*a, **k):
         raise RuntimeError("evaluation failed")
 
     monkeypatch.setattr(protocol, "evaluate_splits", broken)
-    cfg = compose_cfg(f"output.root={tmp_path}", "logger=wandb", "protocol.stop_after=1", "eval.untrained=false",
-                      "+sweep.study=my_study")
+    cfg = compose_cfg(
+        f"output.root={tmp_path}",
+        "logger=wandb",
+        "protocol.stop_after=1",
+        "eval.untrained=false",
+        "+sweep.study=my_study",
+    )
     with pytest.raises(RuntimeError, match="evaluation failed"):
         run(cfg)
     assert exit_codes == [1] and wandb.run is None  # finished, in a failed state

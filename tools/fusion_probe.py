@@ -33,27 +33,32 @@ from kdfplus_pl.protocol import build_module, evaluate_domain
 
 
 def _prefixed(state: dict, prefix: str) -> dict:
-    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+    return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
 
 
-def probe(run_dir: Path, step: int, alphas: list[float], recompute_bn: bool = False,
-          bn_clouds: int = 512) -> list[dict]:
+def probe(
+    run_dir: Path, step: int, alphas: list[float], recompute_bn: bool = False, bn_clouds: int = 512
+) -> list[dict]:
     """One row per (α, statistics): ``{"alpha", "bn", "recall"}`` with Recall@1 per domain 0..step."""
     cfg = OmegaConf.load(run_dir / "config.yaml")
     found = sorted((run_dir / "domains").glob(f"{step}_*/last.ckpt"))
     if not found:
-        raise ConfigError(f"{run_dir}/domains/{step}_*/last.ckpt not found: the probe needs the checkpoint "
-                          "Lightning writes at the end of that domain (run without fast_dev_run, and with "
-                          "checkpoint.keep_domain_checkpoints=true: by default a finished domain's checkpoint "
-                          "is deleted once the next step is saved).")
+        raise ConfigError(
+            f"{run_dir}/domains/{step}_*/last.ckpt not found: the probe needs the checkpoint "
+            "Lightning writes at the end of that domain (run without fast_dev_run, and with "
+            "checkpoint.keep_domain_checkpoints=true: by default a finished domain's checkpoint "
+            "is deleted once the next step is saved)."
+        )
     try:
         state = load_checked(found[0])["state_dict"]  # the sha256 recorded when it was written, weights only
     except ValueError as err:
         raise ConfigError(f"{found[0]} cannot be read: {err}. Rerun that domain to rewrite it.") from err
     teacher_state = _prefixed(state, "teacher.")
     if not teacher_state:
-        raise ConfigError(f"{found[0]} holds no teacher: step {step} of method={cfg.method.name} had none "
-                          "(step 0 never has one; fine-tuning, EWC have none).")
+        raise ConfigError(
+            f"{found[0]} holds no teacher: step {step} of method={cfg.method.name} had none "
+            "(step 0 never has one; fine-tuning, EWC have none)."
+        )
     stores = [prepare_domain(d, cfg.data) for d in domain_configs(cfg)[: step + 1]]
     module = build_module(cfg).eval()
     student_state = copy.deepcopy(_prefixed(state, "backbone."))
@@ -64,7 +69,7 @@ def probe(run_dir: Path, step: int, alphas: list[float], recompute_bn: bool = Fa
     clouds = torch.as_tensor(np.asarray(current.clouds[np.sort(pick)]), dtype=torch.float32)
     rows = []
     for a in alphas:
-        for bn in ([False, True] if recompute_bn else [False]):
+        for bn in [False, True] if recompute_bn else [False]:
             module.backbone.load_state_dict(student_state)
             fuse_into(module.backbone, teacher, a)
             if bn:  # every BatchNorm's statistics re-estimated as a plain average over the clouds
@@ -91,8 +96,11 @@ def main() -> None:
     print("| α (teacher share) | BN statistics | " + " | ".join(names) + " | mean |")
     print("|---" * (len(names) + 3) + "|")
     for r in rows:
-        print(f"| {r['alpha']:g} | {r['bn']} | " + " | ".join(f"{x:.1f}" for x in r["recall"])
-              + f" | {np.mean(r['recall']):.1f} |")
+        print(
+            f"| {r['alpha']:g} | {r['bn']} | "
+            + " | ".join(f"{x:.1f}" for x in r["recall"])
+            + f" | {np.mean(r['recall']):.1f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -27,10 +27,22 @@ from pathlib import Path
 
 import torch
 
-TINY = ["data.preset=tiny", "data.preprocess.num_points=256", "backbone=pointnetvlad_small", "trainer=tiny",
-        "trainer.accelerator=cpu", "method=kdf_plus", "method.memory.num_pairs=16", "trainer.max_epochs=2",
-        "trainer.limit_train_batches=4", "protocol.stop_after=2", "eval.untrained=false", "logger=csv",
-        "checkpoint.every_n_train_steps=2", "data.num_workers=0"]
+TINY = [
+    "data.preset=tiny",
+    "data.preprocess.num_points=256",
+    "backbone=pointnetvlad_small",
+    "trainer=tiny",
+    "trainer.accelerator=cpu",
+    "method=kdf_plus",
+    "method.memory.num_pairs=16",
+    "trainer.max_epochs=2",
+    "trainer.limit_train_batches=4",
+    "protocol.stop_after=2",
+    "eval.untrained=false",
+    "logger=csv",
+    "checkpoint.every_n_train_steps=2",
+    "data.num_workers=0",
+]
 
 
 def command(data_root: Path, run_dir: Path) -> list[str]:
@@ -78,8 +90,9 @@ def main() -> int:
         if prep:
             shutil.rmtree(data_root, ignore_errors=True)  # every tenth trial also prepares the data again
         delay = rng.uniform(0, span_prep if prep else span_run)
-        proc = subprocess.Popen(command(data_root, run_dir), env=env(), stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            command(data_root, run_dir), env=env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
         try:
             proc.wait(timeout=delay)
             killed = False
@@ -91,10 +104,15 @@ def main() -> int:
         ok = rerun.returncode == 0 and ending(run_dir) == ref
         same += ok
         kills += killed
-        print(f"trial {k:2d}: killed at {delay:5.1f} s{'' if killed else ' (had finished)'}: "
-              f"{'identical' if ok else 'DIFFERENT: ' + rerun.stderr[-300:]}", flush=True)
-    print(f"{kills} of {args.trials} trials were killed before their run ended; {same} of {args.trials} ended "
-          "with identical numbers and memory")
+        print(
+            f"trial {k:2d}: killed at {delay:5.1f} s{'' if killed else ' (had finished)'}: "
+            f"{'identical' if ok else 'DIFFERENT: ' + rerun.stderr[-300:]}",
+            flush=True,
+        )
+    print(
+        f"{kills} of {args.trials} trials were killed before their run ended; {same} of {args.trials} ended "
+        "with identical numbers and memory"
+    )
     return 0 if same == args.trials else 1
 
 

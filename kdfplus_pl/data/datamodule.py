@@ -86,7 +86,10 @@ class EvalDataset(Dataset):
     def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
         local = np.asarray(indices, dtype=np.int64)
         rows = self.idx[local]
-        return {"clouds": torch.from_numpy(np.ascontiguousarray(self.store.clouds[rows])), "index": torch.from_numpy(local)}
+        return {
+            "clouds": torch.from_numpy(np.ascontiguousarray(self.store.clouds[rows])),
+            "index": torch.from_numpy(local),
+        }
 
 
 def gather_by_part(parts, which: np.ndarray, local: np.ndarray) -> dict[str, torch.Tensor]:
@@ -217,8 +220,13 @@ class DomainDataModule(L.LightningDataModule):
 
     def selection_dataloader(self) -> DataLoader:
         """The domain's training clouds in order, without augmentation (loss-aware memory selection)."""
-        return DataLoader(PairDataset(self.store, self.domain_id), batch_size=self.eval_batch_size, shuffle=False,
-                          collate_fn=_identity, num_workers=self.num_workers)
+        return DataLoader(
+            PairDataset(self.store, self.domain_id),
+            batch_size=self.eval_batch_size,
+            shuffle=False,
+            collate_fn=_identity,
+            num_workers=self.num_workers,
+        )
 
     def eval_dataloader(self, split: str | EvalSet = "test") -> DataLoader:
         """The test set's clouds (``split="test"``) or the validation split's (``"val"``), in order.
@@ -226,6 +234,9 @@ class DomainDataModule(L.LightningDataModule):
         A choice made at this domain's boundary (the continual setting) may read its ``"val"`` loader
         and the memory; the test loaders only score."""
         return DataLoader(
-            EvalDataset(self.store, split), batch_size=self.eval_batch_size, shuffle=False,
-            collate_fn=_identity, num_workers=self.num_workers,
+            EvalDataset(self.store, split),
+            batch_size=self.eval_batch_size,
+            shuffle=False,
+            collate_fn=_identity,
+            num_workers=self.num_workers,
         )

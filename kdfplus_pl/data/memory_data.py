@@ -143,8 +143,14 @@ class MixedPairDataset(Dataset):
     def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
         idx = np.asarray(indices, np.int64)
         cur, mem = idx[idx < self.offset], idx[idx >= self.offset] - self.offset
-        parts = [p for p in (self.current.__getitems__(cur.tolist()) if len(cur) else None,
-                             self.memory.__getitems__(mem.tolist()) if len(mem) else None) if p is not None]
+        parts = [
+            p
+            for p in (
+                self.current.__getitems__(cur.tolist()) if len(cur) else None,
+                self.memory.__getitems__(mem.tolist()) if len(mem) else None,
+            )
+            if p is not None
+        ]
         return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 

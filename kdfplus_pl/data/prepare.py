@@ -38,7 +38,9 @@ def _plain(cfg: Any) -> Any:
     return cfg
 
 
-def preprocess_config(data_preprocess: Mapping, domain_preprocess: Mapping | None, max_range: float | None) -> PreprocessConfig:
+def preprocess_config(
+    data_preprocess: Mapping, domain_preprocess: Mapping | None, max_range: float | None
+) -> PreprocessConfig:
     """Merge the data-wide preprocessing with a domain's overrides; the sensor range caps max_range."""
     merged = {**_plain(data_preprocess or {}), **_plain(domain_preprocess or {})}
     if max_range is not None and "max_range" not in (domain_preprocess or {}):
@@ -46,7 +48,9 @@ def preprocess_config(data_preprocess: Mapping, domain_preprocess: Mapping | Non
     try:
         cfg = PreprocessConfig(**merged)
     except TypeError as exc:
-        raise ConfigError(f"data.preprocess: {exc}. Allowed keys: {list(PreprocessConfig.__dataclass_fields__)}.") from exc
+        raise ConfigError(
+            f"data.preprocess: {exc}. Allowed keys: {list(PreprocessConfig.__dataclass_fields__)}."
+        ) from exc
     cfg.validate()
     return cfg
 
@@ -72,10 +76,16 @@ def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
         ) from exc
     thresholds.validate(f"domain '{name}'")
     pre = preprocess_config(data_cfg.get("preprocess", {}), domain_cfg.get("preprocess"), source.max_range)
-    validation = ValidationSpec.from_config(data_cfg.get("validation"), domain_cfg.get("validation"),
-                                            f"domain '{name}'")
-    description = {"source": source.describe(), "preprocess": vars(pre), "thresholds": vars(thresholds), "name": name,
-                   "validation": validation.describe()}
+    validation = ValidationSpec.from_config(
+        data_cfg.get("validation"), domain_cfg.get("validation"), f"domain '{name}'"
+    )
+    description = {
+        "source": source.describe(),
+        "preprocess": vars(pre),
+        "thresholds": vars(thresholds),
+        "name": name,
+        "validation": validation.describe(),
+    }
     fingerprint = hashlib.sha256(json.dumps(description, sort_keys=True, default=str).encode()).hexdigest()
     root_dir = Path(str(data_cfg.get("root", "data_cache"))).expanduser()
     root = root_dir / f"{name}-{fingerprint[:12]}"
@@ -86,7 +96,9 @@ def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
     try:
         root_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise DataError(f"cannot create the data folder {root_dir} ({exc}). Fix: set data.root to a writable folder.") from exc
+        raise DataError(
+            f"cannot create the data folder {root_dir} ({exc}). Fix: set data.root to a writable folder."
+        ) from exc
     # Several runs may start on one empty data folder at once (a multirun, a SLURM array): one builds
     # the store, the others wait for it and then reuse it. Without the lock they wrote into the same
     # .partial folder and the first to finish deleted it under the others.
@@ -114,8 +126,15 @@ def prepare_domain(domain_cfg: Mapping, data_cfg: Mapping) -> DomainStore:
     return store
 
 
-def _build(root: Path, name: str, source, pre: PreprocessConfig, thresholds: Thresholds, fingerprint: str,
-           validation: ValidationSpec) -> DomainStore:
+def _build(
+    root: Path,
+    name: str,
+    source,
+    pre: PreprocessConfig,
+    thresholds: Thresholds,
+    fingerprint: str,
+    validation: ValidationSpec,
+) -> DomainStore:
     t0 = time.perf_counter()
     work_dir = root.with_name(root.name + ".partial")  # finished chunks: a killed preparation resumes from them
     arrays = source.build(pre, work_dir=work_dir)
@@ -130,7 +149,9 @@ def _build(root: Path, name: str, source, pre: PreprocessConfig, thresholds: Thr
         **arrays,
     )
     shutil.rmtree(work_dir, ignore_errors=True)
-    log.info("domain '%s': built store %s in %.1f s (%d clouds)", name, root, time.perf_counter() - t0, len(store.clouds))
+    log.info(
+        "domain '%s': built store %s in %.1f s (%d clouds)", name, root, time.perf_counter() - t0, len(store.clouds)
+    )
     return store
 
 
@@ -151,9 +172,11 @@ def check_counts(store: DomainStore, expected: Mapping | None, tolerance: float 
         if key not in have:
             raise ConfigError(f"domain '{store.name}': expected_counts.{key} is unknown; use train and test.")
         if want and abs(have[key] - want) > tolerance * want:
-            out.append(f"domain '{store.name}': {have[key]} {key} clouds, but the paper's Table III has about {want} "
-                       f"(more than {tolerance:.0%} apart). If this is the full dataset, check the test regions, the "
-                       "sequences and the evaluation rule (docs/datasets.md).")
+            out.append(
+                f"domain '{store.name}': {have[key]} {key} clouds, but the paper's Table III has about {want} "
+                f"(more than {tolerance:.0%} apart). If this is the full dataset, check the test regions, the "
+                "sequences and the evaluation rule (docs/datasets.md)."
+            )
     for msg in out:
         log.warning(msg)
         print(f"[kdfplus] warning: {msg}", flush=True)

@@ -67,7 +67,11 @@ class PreprocessConfig:
         def bad(key: str, allowed: str, fix: str) -> ConfigError:
             return ConfigError(f"preprocess.{key}={getattr(self, key)!r} is invalid: allowed {allowed}; {fix}.")
 
-        if isinstance(self.num_points, bool) or not isinstance(self.num_points, (int, np.integer)) or self.num_points < 1:
+        if (
+            isinstance(self.num_points, bool)
+            or not isinstance(self.num_points, (int, np.integer))
+            or self.num_points < 1
+        ):
             raise bad("num_points", "an integer >= 1", "use the point count the model expects, e.g. 4096")
         for key in ("min_range", "max_range", "ground_distance"):
             v = getattr(self, key)
@@ -79,11 +83,16 @@ class PreprocessConfig:
             raise bad("max_range", f"> min_range ({self.min_range} m)", "use e.g. 25 m (MulRan/CL-LPR) or 80 m")
         if self.ground_range is not None:
             g = self.ground_range
-            if isinstance(g, bool) or not isinstance(g, (int, float, np.floating, np.integer)) or not (
-                math.isfinite(g) and g >= self.max_range
+            if (
+                isinstance(g, bool)
+                or not isinstance(g, (int, float, np.floating, np.integer))
+                or not (math.isfinite(g) and g >= self.max_range)
             ):
-                raise bad("ground_range", f"null or a number of metres >= max_range ({self.max_range} m)",
-                          "use null (crop first) or the sensor range, e.g. 80 m for MulRan")
+                raise bad(
+                    "ground_range",
+                    f"null or a number of metres >= max_range ({self.max_range} m)",
+                    "use null (crop first) or the sensor range, e.g. 80 m for MulRan",
+                )
         if not isinstance(self.remove_ground, (bool, np.bool_)):
             raise bad("remove_ground", "true or false", "set a boolean")
         if self.remove_ground:
@@ -97,8 +106,10 @@ class PreprocessConfig:
                 raise bad("ransac_iterations", "an integer >= 1", "use ~100-1000 (default 250)")
         if self.voxel_size is not None:
             v = self.voxel_size
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not (
-                math.isfinite(v) and v > 0
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float, np.floating, np.integer))
+                or not (math.isfinite(v) and v > 0)
             ):
                 raise bad("voxel_size", "null (search automatically) or a number > 0 m", "use null or e.g. 0.3")
         if self.normalise not in _NORMALISE_MODES:

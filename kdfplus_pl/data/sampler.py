@@ -124,7 +124,11 @@ class PairBatchSampler(Sampler[list[int]]):
         self.seed = int(state["seed"])
         self.epoch = int(state["epoch"])
         self.batch_size = int(state["batch_size"])
-        self._resume = {"epoch": self.epoch, "batches": [list(b) for b in state["batches"]], "position": int(state["position"])}
+        self._resume = {
+            "epoch": self.epoch,
+            "batches": [list(b) for b in state["batches"]],
+            "position": int(state["position"]),
+        }
 
 
 class StatefulPairLoader(DataLoader):

@@ -66,7 +66,9 @@ def _records(p: Path, data: bytes, dtype: np.dtype, per_record: int, what: str) 
     so a truncated file gives a clear message instead of 'cannot reshape'."""
     rec = np.dtype(dtype).itemsize * per_record
     if len(data) == 0:
-        raise DataError(f"{what} file {p} is empty (0 bytes): the file is corrupt or was not fully written; re-download it.")
+        raise DataError(
+            f"{what} file {p} is empty (0 bytes): the file is corrupt or was not fully written; re-download it."
+        )
     if len(data) % rec:
         raise DataError(
             f"{what} file {p} has {len(data)} bytes, not a multiple of the {rec}-byte record "
@@ -122,7 +124,9 @@ def read_nclt_bin(path: str | os.PathLike) -> np.ndarray:
     what = "NCLT velodyne_sync scan"
     p, data = _read_bytes(path, what)
     if len(data) == 0:
-        raise DataError(f"{what} file {p} is empty (0 bytes): the file is corrupt or was not fully written; re-download it.")
+        raise DataError(
+            f"{what} file {p} is empty (0 bytes): the file is corrupt or was not fully written; re-download it."
+        )
     rec = NCLT_DTYPE.itemsize
     if len(data) % rec:
         raise DataError(

@@ -164,9 +164,11 @@ class DomainStore:
             return EvalSet("test", self.eval_idx, self.eval_query, self.eval_group, self.evaluation)
         if name == "val":
             if not self.has_validation:
-                raise DataError(f"domain '{self.name}' ({self.root}) has no validation split: it was prepared with "
-                                "validation.fraction=0. Fix: prepare it with data.validation.fraction > 0 (default "
-                                "0.1), or use eval.split=test.")
+                raise DataError(
+                    f"domain '{self.name}' ({self.root}) has no validation split: it was prepared with "
+                    "validation.fraction=0. Fix: prepare it with data.validation.fraction > 0 (default "
+                    "0.1), or use eval.split=test."
+                )
             spec = {k: v for k, v in self.manifest["validation"].items() if k in ("kind", "groups", "exclusion_s")}
             return EvalSet("val", self.val_idx, self.val_query, self.val_group, spec)
         raise ValueError(f"split {name!r} is not one of {SPLITS}")
@@ -214,13 +216,23 @@ class DomainStore:
         clouds = np.ascontiguousarray(clouds, dtype=np.float32)
         n = len(clouds)
         validation = validation or ValidationSpec(fraction=0.0)
-        split = carve_validation(positions, np.asarray(runs), timestamps, np.asarray(train_mask, bool), thresholds,
-                                 evaluation, validation, f"domain '{name}'")
+        split = carve_validation(
+            positions,
+            np.asarray(runs),
+            timestamps,
+            np.asarray(train_mask, bool),
+            thresholds,
+            evaluation,
+            validation,
+            f"domain '{name}'",
+        )
         train_mask = split.train_mask
         train_idx = np.flatnonzero(train_mask).astype(np.int64)
         val_idx = np.flatnonzero(split.val_member).astype(np.int64)
         eval_idx = np.flatnonzero(eval_mask).astype(np.int64)
-        positives, non_negatives = build_tuples(positions[train_idx], thresholds.train_positive, thresholds.train_negative)
+        positives, non_negatives = build_tuples(
+            positions[train_idx], thresholds.train_positive, thresholds.train_negative
+        )
         arrays = {
             "clouds": clouds,
             "positions": np.asarray(positions, np.float64),
@@ -238,8 +250,9 @@ class DomainStore:
             "val_query": split.val_mask[val_idx],
             "val_group": split.val_group[val_idx],
         }
-        if len(arrays["eval_group"]) and not (arrays["eval_group"].min() >= 0 and
-                                              arrays["eval_group"].max() < len(evaluation["groups"])):
+        if len(arrays["eval_group"]) and not (
+            arrays["eval_group"].min() >= 0 and arrays["eval_group"].max() < len(evaluation["groups"])
+        ):
             raise DataError(f"domain '{name}': eval_group ids must index evaluation groups {evaluation['groups']}.")
         for key in ("positions", "runs", "timestamps"):
             if len(arrays[key]) != n:
@@ -457,6 +470,10 @@ class DomainStore:
 def load_or_none(root: str | Path, fingerprint: str) -> DomainStore | None:
     """Open the store at ``root`` if its manifest matches ``fingerprint``; None if absent or stale."""
     manifest = DomainStore.read_manifest(root) if Path(root).is_dir() else None
-    if manifest is None or manifest.get("fingerprint") != fingerprint or manifest.get("format_version") != FORMAT_VERSION:
+    if (
+        manifest is None
+        or manifest.get("fingerprint") != fingerprint
+        or manifest.get("format_version") != FORMAT_VERSION
+    ):
         return None
     return DomainStore.open(root)

@@ -37,7 +37,11 @@ class Csr:
         counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
         ptr = np.zeros(len(lists) + 1, dtype=np.int64)
         np.cumsum(counts, out=ptr[1:])
-        idx = np.concatenate([np.sort(np.asarray(x, dtype=np.int64)) for x in lists]) if len(lists) else np.zeros(0, np.int64)
+        idx = (
+            np.concatenate([np.sort(np.asarray(x, dtype=np.int64)) for x in lists])
+            if len(lists)
+            else np.zeros(0, np.int64)
+        )
         return cls(ptr=ptr, idx=idx.astype(np.int64, copy=False))
 
 

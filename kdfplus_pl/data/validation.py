@@ -46,8 +46,10 @@ class ValidationSpec:
 
     def validate(self, where: str) -> None:
         if not (isinstance(self.fraction, (int, float)) and 0.0 <= float(self.fraction) <= 0.5):
-            raise ConfigError(f"{where}: validation.fraction={self.fraction!r} must be within [0, 0.5] (the share of "
-                              "training clouds held out for validation; default 0.1, 0 for no validation split).")
+            raise ConfigError(
+                f"{where}: validation.fraction={self.fraction!r} must be within [0, 0.5] (the share of "
+                "training clouds held out for validation; default 0.1, 0 for no validation split)."
+            )
         if not (isinstance(self.regions, int) and not isinstance(self.regions, bool) and self.regions >= 1):
             raise ConfigError(f"{where}: validation.regions={self.regions!r} must be an integer >= 1 (default 1).")
         if not (isinstance(self.seed, int) and not isinstance(self.seed, bool)):
@@ -60,8 +62,9 @@ class ValidationSpec:
         try:
             spec = cls(**merged)
         except TypeError:
-            raise ConfigError(f"{where}: validation takes {list(cls.__dataclass_fields__)}, got "
-                              f"{sorted(merged)}.") from None
+            raise ConfigError(
+                f"{where}: validation takes {list(cls.__dataclass_fields__)}, got {sorted(merged)}."
+            ) from None
         spec.validate(where)
         return spec
 
@@ -81,8 +84,9 @@ class ValidationSplit:
     info: dict[str, Any]  # centres, radii and counts, for the manifest
 
 
-def matched_clouds(positions: np.ndarray, runs: np.ndarray, timestamps: np.ndarray, kind: str,
-                   threshold: float, exclusion_s: float) -> np.ndarray:
+def matched_clouds(
+    positions: np.ndarray, runs: np.ndarray, timestamps: np.ndarray, kind: str, threshold: float, exclusion_s: float
+) -> np.ndarray:
     """Which clouds have a true match under the protocol ``kind`` among the given clouds.
 
     multi_session: a cloud of another run within ``threshold``; single_session: a cloud of the same
@@ -107,8 +111,16 @@ def matched_clouds(positions: np.ndarray, runs: np.ndarray, timestamps: np.ndarr
     return out
 
 
-def carve_validation(positions: np.ndarray, runs: np.ndarray, timestamps: np.ndarray, train_mask: np.ndarray,
-                     thresholds, evaluation: dict[str, Any], spec: ValidationSpec, where: str) -> ValidationSplit:
+def carve_validation(
+    positions: np.ndarray,
+    runs: np.ndarray,
+    timestamps: np.ndarray,
+    train_mask: np.ndarray,
+    thresholds,
+    evaluation: dict[str, Any],
+    spec: ValidationSpec,
+    where: str,
+) -> ValidationSplit:
     """Carve the validation regions out of ``train_mask`` (see the module docstring for the rule)."""
     n = len(positions)
     kind = evaluation["kind"]
@@ -118,22 +130,32 @@ def carve_validation(positions: np.ndarray, runs: np.ndarray, timestamps: np.nda
         val_eval["exclusion_s"] = exclusion
     train = np.flatnonzero(train_mask)
     target = int(round(float(spec.fraction) * len(train)))
-    none = ValidationSplit(np.asarray(train_mask, bool).copy(), np.zeros(n, bool), np.zeros(n, bool),
-                           np.zeros(n, np.int32), val_eval,
-                           {"centres": [], "radii_m": [], "ring": 0, "training_region": len(train)})
+    none = ValidationSplit(
+        np.asarray(train_mask, bool).copy(),
+        np.zeros(n, bool),
+        np.zeros(n, bool),
+        np.zeros(n, np.int32),
+        val_eval,
+        {"centres": [], "radii_m": [], "ring": 0, "training_region": len(train)},
+    )
     if target == 0:
         return none
     pos = np.asarray(positions, np.float64)[train]
     run = np.asarray(runs)[train]
     time = np.asarray(timestamps, np.float64)[train]
-    fix = ("Fix: set validation.fraction=0 in this domain's config (or data.validation.fraction=0 for every "
-           "domain; then no setting can be chosen on held-out data), or add runs that revisit the same places.")
+    fix = (
+        "Fix: set validation.fraction=0 in this domain's config (or data.validation.fraction=0 for every "
+        "domain; then no setting can be chosen on held-out data), or add runs that revisit the same places."
+    )
     candidates = matched_clouds(pos, run, time, kind, thresholds.test, exclusion)
     if not candidates.any():
-        what = ("a cloud of another run" if kind == "multi_session"
-                else f"an older frame of its sequence (> {exclusion} s)")
-        raise DataError(f"{where}: no training cloud has {what} within {thresholds.test} m, so a validation split "
-                        f"cannot be scored by the {kind.replace('_', '-')} protocol. {fix}")
+        what = (
+            "a cloud of another run" if kind == "multi_session" else f"an older frame of its sequence (> {exclusion} s)"
+        )
+        raise DataError(
+            f"{where}: no training cloud has {what} within {thresholds.test} m, so a validation split "
+            f"cannot be scored by the {kind.replace('_', '-')} protocol. {fix}"
+        )
     rng = np.random.default_rng([spec.seed, 4242])
     val = np.zeros(len(train), bool)
     centres, radii = [], []
@@ -160,8 +182,10 @@ def carve_validation(positions: np.ndarray, runs: np.ndarray, timestamps: np.nda
     ring = ~val & np.isfinite(dist)
     scored, groups = _scored_sets(pos, run, time, val, kind, thresholds.test, exclusion)
     if not groups:
-        raise DataError(f"{where}: the validation region ({int(val.sum())} training clouds around "
-                        f"{np.round(centres, 2).tolist()}) holds no query with a true match. {fix}")
+        raise DataError(
+            f"{where}: the validation region ({int(val.sum())} training clouds around "
+            f"{np.round(centres, 2).tolist()}) holds no query with a true match. {fix}"
+        )
     out_train = np.zeros(n, bool)
     out_train[train[~val & ~ring]] = True
     val_mask, val_member, val_group = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, np.int32)
@@ -170,8 +194,13 @@ def carve_validation(positions: np.ndarray, runs: np.ndarray, timestamps: np.nda
         val_mask[train[queries]] = True
         val_group[train[members]] = g
     val_eval["groups"] = [name for name, _, _ in groups]
-    info = {"centres": centres, "radii_m": radii, "ring": int(ring.sum()), "training_region": len(train),
-            "unscored": int(val.sum() - scored)}
+    info = {
+        "centres": centres,
+        "radii_m": radii,
+        "ring": int(ring.sum()),
+        "training_region": len(train),
+        "unscored": int(val.sum() - scored),
+    }
     return ValidationSplit(out_train, val_mask, val_member, val_group, val_eval, info)
 
 

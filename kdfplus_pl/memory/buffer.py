@@ -52,8 +52,12 @@ class MemoryBuffer:
         return dom, idx
 
     def state_dict(self) -> dict[str, Any]:
-        return {"num_pairs": self.num_pairs, "domain": self.domain.tolist(), "anchor": self.anchor.tolist(),
-                "positive": self.positive.tolist()}
+        return {
+            "num_pairs": self.num_pairs,
+            "domain": self.domain.tolist(),
+            "anchor": self.anchor.tolist(),
+            "positive": self.positive.tolist(),
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.num_pairs = int(state["num_pairs"])

@@ -35,7 +35,9 @@ class EqualDomain:
 
     def __init__(self, removal: str = "random"):
         if removal not in ("random", "first"):
-            raise ConfigError(f"method.memory.removal={removal!r}: choose 'random' (the paper) or 'first' (MICL's code).")
+            raise ConfigError(
+                f"method.memory.removal={removal!r}: choose 'random' (the paper) or 'first' (MICL's code)."
+            )
         self.removal = removal
 
     def new_domain_quota(self, buffer: MemoryBuffer, domain: int) -> int:
@@ -49,7 +51,9 @@ class EqualDomain:
         for d in buffer.domains:
             slots = buffer.entries(d)
             if len(slots) > shares[d]:
-                slots = slots[: shares[d]] if self.removal == "first" else rng.choice(slots, size=shares[d], replace=False)
+                slots = (
+                    slots[: shares[d]] if self.removal == "first" else rng.choice(slots, size=shares[d], replace=False)
+                )
             keep.append(slots)
         buffer.keep(np.concatenate(keep) if keep else np.zeros(0, np.int64))
 

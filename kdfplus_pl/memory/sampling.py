@@ -59,7 +59,9 @@ def choose_partners(anchors: np.ndarray, positives: Csr, rng: np.random.Generato
     return np.asarray(partners, np.int64)
 
 
-def select_pairs(positives: Csr, k: int, rng: np.random.Generator, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def select_pairs(
+    positives: Csr, k: int, rng: np.random.Generator, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """k (anchor, positive) pairs among anchors that have a positive; ``weights`` None → uniform."""
     has_pos = positives.counts() > 0
     w = np.where(has_pos, 1.0 if weights is None else weights, 0.0)

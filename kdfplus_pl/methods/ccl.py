@@ -37,8 +37,12 @@ class Projector(nn.Module):
 
     def __init__(self, in_dim: int = 256, out_dim: int = 128):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(in_dim, in_dim, bias=False), nn.BatchNorm1d(in_dim), nn.ReLU(inplace=True),
-                                 nn.Linear(in_dim, out_dim))
+        self.net = nn.Sequential(
+            nn.Linear(in_dim, in_dim, bias=False),
+            nn.BatchNorm1d(in_dim),
+            nn.ReLU(inplace=True),
+            nn.Linear(in_dim, out_dim),
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.net(x), dim=1)
@@ -72,8 +76,10 @@ class ProjectorPart(MethodPart):
         if proj_dim < 1:
             raise ConfigError(f"method.distill.proj_dim={proj_dim} must be >= 1 (CCL / MICL: 128).")
         if teacher_bn not in ("running", "batch"):
-            raise ConfigError(f"method.distill.teacher_bn={teacher_bn!r}: choose 'batch' (the memory batch's own "
-                              "statistics, as the student) or 'running' (the snapshot's, eval mode).")
+            raise ConfigError(
+                f"method.distill.teacher_bn={teacher_bn!r}: choose 'batch' (the memory batch's own "
+                "statistics, as the student) or 'running' (the snapshot's, eval mode)."
+            )
         self.proj_dim = int(proj_dim)
         self.teacher_bn = teacher_bn
         self.projector: Projector | None = None
@@ -102,16 +108,26 @@ class DistributionDistillation(RelaxedWeight, ProjectorPart):
     needs_teacher = True
     needs_memory = True
 
-    def __init__(self, weight: float = 1.0, temperature: float = 0.1, adjust_weight: bool = True, gamma: float = 10.0,
-                 epochs: int | None = None, proj_dim: int = 128, teacher_bn: str = "running",
-                 contrastive: dict | None = None):
+    def __init__(
+        self,
+        weight: float = 1.0,
+        temperature: float = 0.1,
+        adjust_weight: bool = True,
+        gamma: float = 10.0,
+        epochs: int | None = None,
+        proj_dim: int = 128,
+        teacher_bn: str = "running",
+        contrastive: dict | None = None,
+    ):
         super().__init__(proj_dim, teacher_bn)
         con = dict(contrastive or {})
         try:
             self.contrastive = ContrastiveBank(**con) if con.pop("enabled", False) else None
         except TypeError as err:  # a misspelt key
-            raise ConfigError(f"method.distill.contrastive: {err}. Keys: enabled, weight, temperature, "
-                              "num_negatives, momentum, replace_pr.") from None
+            raise ConfigError(
+                f"method.distill.contrastive: {err}. Keys: enabled, weight, temperature, "
+                "num_negatives, momentum, replace_pr."
+            ) from None
         # CCL's L_con replaces the triplet in the total (the module still computes and logs it).
         self.replaces_pr = self.contrastive is not None and self.contrastive.replace_pr
         if weight < 0:

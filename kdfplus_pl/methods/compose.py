@@ -29,8 +29,20 @@ from kdfplus_pl.methods.base import PARTS, MethodPart
 REPLAY_MODES = ("none", "er", "mix", "sample_er", "pairs_er_mix")
 SAMPLINGS = ("random", "loss_aware")
 # Every key a method block may have: a misspelt one (``rehersal:``) would otherwise train without the part.
-METHOD_KEYS = ("name", "distill", "rehearsal", "fusion", "replay", "memory", "sampling", "sampling_floor",
-               "loss_head", "pr_on", "memory_forward", "teacher_norm")
+METHOD_KEYS = (
+    "name",
+    "distill",
+    "rehearsal",
+    "fusion",
+    "replay",
+    "memory",
+    "sampling",
+    "sampling_floor",
+    "loss_head",
+    "pr_on",
+    "memory_forward",
+    "teacher_norm",
+)
 
 
 @dataclass
@@ -72,8 +84,12 @@ def _part(name: str, kwargs: dict[str, Any], where: str) -> MethodPart:
 
 # A scalar where a block belongs is read as that block's main key, so ``method.memory=max_replacement``
 # (DESIGN.md's spelling of a Table V ablation) and ``method.rehearsal=true`` mean what they say.
-SHORTHANDS = {"distill": ("name", str), "memory": ("policy", str), "rehearsal": ("enabled", bool),
-              "fusion": ("enabled", bool)}
+SHORTHANDS = {
+    "distill": ("name", str),
+    "memory": ("policy", str),
+    "rehearsal": ("enabled", bool),
+    "fusion": ("enabled", bool),
+}
 
 
 def _block(cfg: dict[str, Any], key: str, where: str) -> dict[str, Any]:
@@ -85,8 +101,10 @@ def _block(cfg: dict[str, Any], key: str, where: str) -> dict[str, Any]:
     main, kind = SHORTHANDS[key]
     if isinstance(value, kind):
         return {main: value}
-    raise ConfigError(f"{where}: method.{key}={value!r} is neither a block nor a {kind.__name__}. Write "
-                      f"method.{key}.{main}=… (or method.{key}=<{kind.__name__}>), docs/methods.md.")
+    raise ConfigError(
+        f"{where}: method.{key}={value!r} is neither a block nor a {kind.__name__}. Write "
+        f"method.{key}.{main}=… (or method.{key}=<{kind.__name__}>), docs/methods.md."
+    )
 
 
 def build_method(cfg: dict[str, Any]) -> Method:
@@ -95,8 +113,11 @@ def build_method(cfg: dict[str, Any]) -> Method:
     where = f"method '{name}'"
     for key in sorted(set(cfg) - set(METHOD_KEYS)):
         near = difflib.get_close_matches(key, METHOD_KEYS, n=1)
-        raise ConfigError(f"{where}: method.{key} is not a method setting" + (f" (did you mean method.{near[0]}?)" if near
-                          else "") + f". A method block takes {', '.join(METHOD_KEYS)} (docs/methods.md).")
+        raise ConfigError(
+            f"{where}: method.{key} is not a method setting"
+            + (f" (did you mean method.{near[0]}?)" if near else "")
+            + f". A method block takes {', '.join(METHOD_KEYS)} (docs/methods.md)."
+        )
     parts: list[MethodPart] = []
     distill = _block(cfg, "distill", where)
     dname = distill.pop("name", None)
@@ -128,38 +149,56 @@ def build_method(cfg: dict[str, Any]) -> Method:
     if needs_memory and policy is None:
         raise ConfigError(f"{where}: {needs_memory} work on memory samples but method.memory is not set.")
     if policy is not None and replay == "none":
-        raise ConfigError(f"{where}: a memory is configured but replay=none, so it would never be used. "
-                          "Set method.replay=er or mix, or method.memory=null.")
+        raise ConfigError(
+            f"{where}: a memory is configured but replay=none, so it would never be used. "
+            "Set method.replay=er or mix, or method.memory=null."
+        )
     if replay != "none" and policy is None:
         raise ConfigError(f"{where}: replay={replay} needs a memory (method.memory.policy, method.memory.num_pairs).")
     if policy is not None and sampling is None:
         raise ConfigError(f"{where}: a memory needs a sampling strategy (method.sampling=random or loss_aware).")
     head = cfg.get("loss_head")
     if head is not None and not hasattr(head, "items"):
-        raise ConfigError(f"{where}: method.loss_head={head!r} must be a block (hidden, lr_scale, detach_input) "
-                          "or null.")
+        raise ConfigError(
+            f"{where}: method.loss_head={head!r} must be a block (hidden, lr_scale, detach_input) or null."
+        )
     if sampling == "loss_aware" and not head:
         raise ConfigError(f"{where}: sampling=loss_aware needs the loss-prediction head (method.loss_head).")
     unknown = sorted(set(head or {}) - {"hidden", "lr_scale", "detach_input"})
     if unknown:
-        raise ConfigError(f"{where}: method.loss_head has unknown keys {unknown}; it takes hidden, lr_scale and "
-                          "detach_input.")
+        raise ConfigError(
+            f"{where}: method.loss_head has unknown keys {unknown}; it takes hidden, lr_scale and detach_input."
+        )
     pr_on = cfg.get("pr_on") or "current"
     if pr_on not in ("current", "all"):
         raise ConfigError(f"{where}: pr_on={pr_on!r}: choose 'current' (the paper) or 'all' (InCloud).")
     memory_forward = cfg.get("memory_forward") or "joint"
     if memory_forward not in ("joint", "separate"):
-        raise ConfigError(f"{where}: memory_forward={memory_forward!r}: choose 'joint' (one forward pass over the "
-                          "current and memory clouds) or 'separate' (one each, so BatchNorm normalises each alone).")
+        raise ConfigError(
+            f"{where}: memory_forward={memory_forward!r}: choose 'joint' (one forward pass over the "
+            "current and memory clouds) or 'separate' (one each, so BatchNorm normalises each alone)."
+        )
     if memory_forward == "separate" and pr_on != "current":
         raise ConfigError(f"{where}: memory_forward=separate needs pr_on=current (L_PR on the current clouds).")
     teacher_norm = cfg.get("teacher_norm") or "running"
     if teacher_norm not in ("running", "batch"):
-        raise ConfigError(f"{where}: teacher_norm={teacher_norm!r}: choose 'running' (the teacher's BatchNorm in eval "
-                          "mode) or 'batch' (the statistics of the batch the student normalises by; docs/methods.md).")
+        raise ConfigError(
+            f"{where}: teacher_norm={teacher_norm!r}: choose 'running' (the teacher's BatchNorm in eval "
+            "mode) or 'batch' (the statistics of the batch the student normalises by; docs/methods.md)."
+        )
     floor = float(cfg.get("sampling_floor", 0.01))
     if floor < 0:
         raise ConfigError(f"{where}: sampling_floor={floor} must be >= 0.")
-    return Method(name=name, parts=parts, replay=replay, memory_policy=policy, num_pairs=num_pairs,
-                  sampling=sampling, sampling_floor=floor, loss_head=dict(head) if head else None, pr_on=pr_on,
-                  memory_forward=memory_forward, teacher_norm=teacher_norm)
+    return Method(
+        name=name,
+        parts=parts,
+        replay=replay,
+        memory_policy=policy,
+        num_pairs=num_pairs,
+        sampling=sampling,
+        sampling_floor=floor,
+        loss_head=dict(head) if head else None,
+        pr_on=pr_on,
+        memory_forward=memory_forward,
+        teacher_norm=teacher_norm,
+    )

@@ -22,9 +22,15 @@ from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.methods.base import MethodPart, register_part
 
 
-def ranking_kd(student: torch.Tensor, teacher: torch.Tensor, top_k: int, temperature: float,
-               student_cand: torch.Tensor | None = None, teacher_cand: torch.Tensor | None = None,
-               exclude_self: bool = True) -> torch.Tensor:
+def ranking_kd(
+    student: torch.Tensor,
+    teacher: torch.Tensor,
+    top_k: int,
+    temperature: float,
+    student_cand: torch.Tensor | None = None,
+    teacher_cand: torch.Tensor | None = None,
+    exclude_self: bool = True,
+) -> torch.Tensor:
     """Listwise KD of each anchor's teacher top-k ranking; rows of ``student``/``teacher`` are anchors."""
     s_c = student if student_cand is None else student_cand
     t_c = teacher if teacher_cand is None else teacher_cand
@@ -54,7 +60,12 @@ class RankingDistillation(MethodPart):
             raise ConfigError(f"method.distill.candidates={candidates!r}: choose 'memory' or 'mixed'.")
         if temperature <= 0 or top_k < 2:
             raise ConfigError("method.distill: temperature must be > 0 and top_k >= 2.")
-        self.weight, self.top_k, self.temperature, self.candidates = float(weight), int(top_k), float(temperature), candidates
+        self.weight, self.top_k, self.temperature, self.candidates = (
+            float(weight),
+            int(top_k),
+            float(temperature),
+            candidates,
+        )
 
     @property
     def needs_teacher_on_current(self) -> bool:
@@ -66,8 +77,15 @@ class RankingDistillation(MethodPart):
             return {}
         emb = out["embedding"]
         if self.candidates == "mixed":
-            kd = ranking_kd(emb[mem], out["teacher_memory"], self.top_k, self.temperature,
-                            student_cand=emb, teacher_cand=out["teacher_all"], exclude_self=False)
+            kd = ranking_kd(
+                emb[mem],
+                out["teacher_memory"],
+                self.top_k,
+                self.temperature,
+                student_cand=emb,
+                teacher_cand=out["teacher_all"],
+                exclude_self=False,
+            )
         else:
             kd = ranking_kd(emb[mem], out["teacher_memory"], self.top_k, self.temperature)
         return {"kd": self.weight * kd}

@@ -39,7 +39,9 @@ def fisher_batches(dataset, positives, batch_size: int, seed: int, max_batches: 
         yield dataset.__getitems__(idx)
 
 
-def estimate_fisher(backbone: torch.nn.Module, criterion, batches: Iterable[dict], bn: str = "eval") -> dict[str, torch.Tensor]:
+def estimate_fisher(
+    backbone: torch.nn.Module, criterion, batches: Iterable[dict], bn: str = "eval"
+) -> dict[str, torch.Tensor]:
     """Diagonal empirical Fisher: Σ_batches |b| · g_b² / Σ |b|, g_b the gradient of the batch's triplet loss."""
     named = [(n, p) for n, p in backbone.named_parameters() if p.requires_grad]
     fisher = {n: torch.zeros_like(p, dtype=torch.float32) for n, p in named}
@@ -68,9 +70,13 @@ def estimate_fisher(backbone: torch.nn.Module, criterion, batches: Iterable[dict
     return {n: f / max(seen, 1) for n, f in fisher.items()}
 
 
-def ewc_penalty(backbone: torch.nn.Module, fisher: dict[str, torch.Tensor], theta: dict[str, torch.Tensor]) -> torch.Tensor:
+def ewc_penalty(
+    backbone: torch.nn.Module, fisher: dict[str, torch.Tensor], theta: dict[str, torch.Tensor]
+) -> torch.Tensor:
     """Σ_n F_n (θ_n − θ*_n)² (no λ, no ½)."""
-    terms = [(fisher[n].to(p) * (p - theta[n].to(p)).pow(2)).sum() for n, p in backbone.named_parameters() if n in fisher]
+    terms = [
+        (fisher[n].to(p) * (p - theta[n].to(p)).pow(2)).sum() for n, p in backbone.named_parameters() if n in fisher
+    ]
     if not terms:
         return next(backbone.parameters()).sum() * 0.0
     return torch.stack(terms).sum()
@@ -81,18 +87,28 @@ class EWC(MethodPart):
     needs_teacher = False  # it keeps its own θ*
     needs_memory = False
 
-    def __init__(self, weight: float = 100.0, fisher_on: str = "old", fisher_batch_size: int = 16,
-                 fisher_max_batches: int | None = None, fisher_bn: str = "eval"):
+    def __init__(
+        self,
+        weight: float = 100.0,
+        fisher_on: str = "old",
+        fisher_batch_size: int = 16,
+        fisher_max_batches: int | None = None,
+        fisher_bn: str = "eval",
+    ):
         if weight < 0:
             raise ConfigError(f"method.distill.weight={weight} must be >= 0 (InCloud: 100).")
         if fisher_on not in ("old", "new"):
-            raise ConfigError(f"method.distill.fisher_on={fisher_on!r}: choose 'old' (standard EWC) or 'new' (InCloud's code).")
+            raise ConfigError(
+                f"method.distill.fisher_on={fisher_on!r}: choose 'old' (standard EWC) or 'new' (InCloud's code)."
+            )
         if fisher_bn not in ("eval", "train"):
             raise ConfigError(f"method.distill.fisher_bn={fisher_bn!r}: choose 'eval' or 'train'.")
         if fisher_batch_size < 4:
             raise ConfigError(f"method.distill.fisher_batch_size={fisher_batch_size} must be >= 4 (two pairs).")
         if fisher_max_batches is not None and fisher_max_batches < 1:
-            raise ConfigError(f"method.distill.fisher_max_batches={fisher_max_batches} must be >= 1 or null (a full pass).")
+            raise ConfigError(
+                f"method.distill.fisher_max_batches={fisher_max_batches} must be >= 1 or null (a full pass)."
+            )
         self.weight, self.fisher_on, self.fisher_bn = float(weight), fisher_on, fisher_bn
         self.fisher_batch_size = int(fisher_batch_size)
         self.fisher_max_batches = None if fisher_max_batches is None else int(fisher_max_batches)
@@ -145,5 +161,6 @@ class EWC(MethodPart):
     def load_state_dict(self, state):
         def clone(d):
             return None if d is None else {k: v.detach().clone() for k, v in d.items()}
+
         self.fisher, self.theta = clone(state.get("fisher")), clone(state.get("theta"))
         self.pending = bool(state.get("pending", False))

@@ -44,12 +44,15 @@ class KnowledgeFusion(MethodPart):
     def __init__(self, alpha: float | str = 0.5, grid: Sequence[float] = DEFAULT_GRID):
         self.auto = alpha == "auto"
         if not self.auto and (isinstance(alpha, str) or not 0 <= alpha <= 1):
-            raise ConfigError(f"method.fusion.alpha={alpha!r} must be within [0, 1], or 'auto' (chosen at each "
-                                  "boundary on the memory and the current validation split).")
+            raise ConfigError(
+                f"method.fusion.alpha={alpha!r} must be within [0, 1], or 'auto' (chosen at each "
+                "boundary on the memory and the current validation split)."
+            )
         grid = [float(a) for a in grid]
         if not grid or any(not 0 <= a <= 1 for a in grid) or len(set(grid)) != len(grid):
-            raise ConfigError(f"method.fusion.grid={grid} must list distinct weights within [0, 1] (default "
-                              f"{list(DEFAULT_GRID)}).")
+            raise ConfigError(
+                f"method.fusion.grid={grid} must list distinct weights within [0, 1] (default {list(DEFAULT_GRID)})."
+            )
         self.alpha = None if self.auto else float(alpha)
         self.grid = sorted(grid)
         self.chosen: dict[int, float] = {}  # boundary (domain id) -> the α fused with
@@ -83,8 +86,10 @@ class KnowledgeFusion(MethodPart):
 
     def summary(self) -> dict[str, Any]:
         """The α fused with after each step (1-based step numbers), and the auto search's scores."""
-        out: dict[str, Any] = {"alpha": {str(d + 1): a for d, a in sorted(self.chosen.items())},
-                               "mode": "auto" if self.auto else "fixed"}
+        out: dict[str, Any] = {
+            "alpha": {str(d + 1): a for d, a in sorted(self.chosen.items())},
+            "mode": "auto" if self.auto else "fixed",
+        }
         if self.scores:
             out["search"] = {str(d + 1): v for d, v in sorted(self.scores.items())}
         return out
@@ -99,8 +104,10 @@ class KnowledgeFusion(MethodPart):
             fuse_into(module.backbone, module.teacher, alpha)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"chosen": {str(k): v for k, v in self.chosen.items()},
-                "scores": {str(k): v for k, v in self.scores.items()}}
+        return {
+            "chosen": {str(k): v for k, v in self.chosen.items()},
+            "scores": {str(k): v for k, v in self.scores.items()},
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.chosen = {int(k): float(v) for k, v in (state or {}).get("chosen", {}).items()}

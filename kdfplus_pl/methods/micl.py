@@ -24,8 +24,9 @@ from kdfplus_pl.methods.ccl import ProjectorPart
 WEIGHTED = (("pr", "tri_memory"), ("mi_cp",), ("mi_seen",), ("mi_new",))
 
 
-def info_nce_mean_pos(u: torch.Tensor, v: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor,
-                      temperature: float = 0.07) -> torch.Tensor:
+def info_nce_mean_pos(
+    u: torch.Tensor, v: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor, temperature: float = 0.07
+) -> torch.Tensor:
     """Mean over anchors of −log(mean_P e^{s/T} / (mean_P e^{s/T} + Σ_N e^{s/T})), s = ⟨u_i, v_j⟩ (normalised rows).
 
     In log space for stability. Anchors without a positive are skipped (MICL assumes none exist).
@@ -59,8 +60,9 @@ class MICL(ProjectorPart):
     needs_teacher = True
     needs_memory = True
 
-    def __init__(self, temperature: float = 0.07, uncertainty_weight: bool = True, proj_dim: int = 128,
-                 sigma_min: float = 1e-3):
+    def __init__(
+        self, temperature: float = 0.07, uncertainty_weight: bool = True, proj_dim: int = 128, sigma_min: float = 1e-3
+    ):
         super().__init__(proj_dim)
         if temperature <= 0:
             raise ConfigError(f"method.distill.temperature={temperature} must be > 0 (MICL: 0.07).")
@@ -96,7 +98,8 @@ class MICL(ProjectorPart):
                 terms["mi_cp"] = info_nce_mean_pos(zm, self.teacher_project(old), pm, nm, self.temperature)
         if self.sigma is not None:
             out.setdefault("stats", {}).update(
-                {f"micl/sigma_{i}": self.sigma.sigma[i].detach() for i in range(len(WEIGHTED))})
+                {f"micl/sigma_{i}": self.sigma.sigma[i].detach() for i in range(len(WEIGHTED))}
+            )
         return terms
 
     def combine(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -111,4 +114,3 @@ class MICL(ProjectorPart):
         idx = [i for i, group in enumerate(WEIGHTED) if any(n in terms for n in group)]
         losses = [sum(terms[n] for n in WEIGHTED[i] if n in terms) for i in idx]
         return uncertainty_weighting(losses, sigma[idx]) + sum(rest)
-

@@ -63,8 +63,9 @@ def partner_index(pos_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.where(use_pair, pair, first), valid
 
 
-def moco_loss(q: torch.Tensor, k_pos: torch.Tensor, k_neg: torch.Tensor, neg_valid: torch.Tensor,
-              temperature: float) -> torch.Tensor:
+def moco_loss(
+    q: torch.Tensor, k_pos: torch.Tensor, k_neg: torch.Tensor, neg_valid: torch.Tensor, temperature: float
+) -> torch.Tensor:
     """Mean over rows of CE([⟨q, k_pos⟩, ⟨q, k_neg_j⟩ for valid j] / T, target 0); k_neg: (B, K, d)."""
     pos = (q * k_pos).sum(1, keepdim=True)
     neg = torch.einsum("bd,bkd->bk", q, k_neg).masked_fill(~neg_valid, float("-inf"))
@@ -75,25 +76,32 @@ def moco_loss(q: torch.Tensor, k_pos: torch.Tensor, k_neg: torch.Tensor, neg_val
 class ContrastiveBank:
     """The key encoder, the feature bank and L_con; owned by the ``distribution`` part when enabled."""
 
-    def __init__(self, weight: float = 1.0, temperature: float = 0.07, num_negatives: int = 1000,
-                 momentum: float = 0.99, replace_pr: bool = True):
+    def __init__(
+        self,
+        weight: float = 1.0,
+        temperature: float = 0.07,
+        num_negatives: int = 1000,
+        momentum: float = 0.99,
+        replace_pr: bool = True,
+    ):
         if weight < 0:
             raise ConfigError(f"method.distill.contrastive.weight={weight} must be >= 0 (CCL: 1).")
         if temperature <= 0:
             raise ConfigError(f"method.distill.contrastive.temperature={temperature} must be > 0 (CCL: 0.07).")
         if num_negatives < 1:
-            raise ConfigError(f"method.distill.contrastive.num_negatives={num_negatives} must be >= 1 "
-                              "(CCL: 1000 in continual steps).")
+            raise ConfigError(
+                f"method.distill.contrastive.num_negatives={num_negatives} must be >= 1 (CCL: 1000 in continual steps)."
+            )
         if not 0.0 <= momentum < 1.0:
             raise ConfigError(f"method.distill.contrastive.momentum={momentum} must be in [0, 1) (CCL: 0.99).")
         self.weight, self.temperature = float(weight), float(temperature)
         self.num_negatives, self.momentum = int(num_negatives), float(momentum)
         self.replace_pr = bool(replace_pr)
         self.key_encoder: KeyEncoder | None = None
-        self.bank: torch.Tensor | None = None            # (N, d) normalised keys
-        self.bank_domain: torch.Tensor | None = None     # (N,) domain id of each slot
+        self.bank: torch.Tensor | None = None  # (N, d) normalised keys
+        self.bank_domain: torch.Tensor | None = None  # (N,) domain id of each slot
         self.bank_positions: torch.Tensor | None = None  # (N, 2) metres
-        self.num_current = 0                             # slots [0, num_current) are the domain's clouds
+        self.num_current = 0  # slots [0, num_current) are the domain's clouds
 
     def on_domain_start(self, module, projector: nn.Module) -> None:
         self.key_encoder = KeyEncoder(module.backbone, projector)
@@ -138,8 +146,9 @@ class ContrastiveBank:
             self.fill(module)
         # After a resume the bank and the encoder come from a checkpoint (on the CPU); the mode is MoCo's.
         dev = module.device
-        self.bank, self.bank_domain, self.bank_positions = (t.to(dev) for t in (self.bank, self.bank_domain,
-                                                                               self.bank_positions))
+        self.bank, self.bank_domain, self.bank_positions = (
+            t.to(dev) for t in (self.bank, self.bank_domain, self.bank_positions)
+        )
         enc = self.key_encoder.to(dev).train()
         enc.momentum_update(module.backbone, projector, self.momentum)
         keys = enc(clouds[rows])
@@ -151,8 +160,13 @@ class ContrastiveBank:
         dist = (self.bank_positions[draw] - batch["positions"][rows].to(self.bank.device)[:, None]).norm(dim=2)
         same = self.bank_domain[draw] == batch["domain"][rows].to(self.bank.device)[:, None]
         neg_valid = ~same | (dist > batch["neg_th"][rows].to(self.bank.device)[:, None])
-        loss = moco_loss(q[valid], keys[partner][valid], self.bank[draw][valid].to(q.dtype), neg_valid[valid],
-                         self.temperature) if valid.any() else q.sum() * 0.0
+        loss = (
+            moco_loss(
+                q[valid], keys[partner][valid], self.bank[draw][valid].to(q.dtype), neg_valid[valid], self.temperature
+            )
+            if valid.any()
+            else q.sum() * 0.0
+        )
         self.bank[self.slots(batch, rows)] = keys.float()
         return self.weight * loss
 
@@ -160,10 +174,13 @@ class ContrastiveBank:
     def state_dict(self) -> dict[str, Any]:
         if self.key_encoder is None:
             return {}
-        return {"key_encoder": self.key_encoder.state_dict(), "num_current": self.num_current,
-                "bank": None if self.bank is None else self.bank.cpu(),
-                "bank_domain": None if self.bank_domain is None else self.bank_domain.cpu(),
-                "bank_positions": None if self.bank_positions is None else self.bank_positions.cpu()}
+        return {
+            "key_encoder": self.key_encoder.state_dict(),
+            "num_current": self.num_current,
+            "bank": None if self.bank is None else self.bank.cpu(),
+            "bank_domain": None if self.bank_domain is None else self.bank_domain.cpu(),
+            "bank_positions": None if self.bank_positions is None else self.bank_positions.cpu(),
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if not state or self.key_encoder is None:

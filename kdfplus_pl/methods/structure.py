@@ -47,8 +47,10 @@ class RelaxedWeight:
             return self.weight
         epochs = self.epochs or getattr(module.trainer, "max_epochs", None)
         if epochs is None or epochs < 1:
-            raise ConfigError(f"method.distill ({self.part_name}): the relaxation needs the number of epochs; "
-                              "set trainer.max_epochs or method.distill.epochs, or adjust_weight=false.")
+            raise ConfigError(
+                f"method.distill ({self.part_name}): the relaxation needs the number of epochs; "
+                "set trainer.max_epochs or method.distill.epochs, or adjust_weight=false."
+            )
         return self.weight * relaxation_factor(module.current_epoch, epochs, self.gamma)
 
 
@@ -73,8 +75,9 @@ def chunk_size(batch: int, dim: int, budget: int) -> int:
     return max(1, min(batch, budget // max(batch * max(batch, dim), 1)))
 
 
-def structure_kd(new: torch.Tensor, old: torch.Tensor, margin: float = 2e-4, chunk: int | None = None,
-                 budget: int = 2**22) -> torch.Tensor:
+def structure_kd(
+    new: torch.Tensor, old: torch.Tensor, margin: float = 2e-4, chunk: int | None = None, budget: int = 2**22
+) -> torch.Tensor:
     """Mean of the non-zero hinged Smooth-L1 angle differences over all B³ ordered triples."""
     old = old.detach()
     B = new.shape[0]
@@ -102,8 +105,15 @@ class StructureAwareDistillation(RelaxedWeight, MethodPart):
     needs_memory = False  # InCloud replays, but the loss itself is defined on any batch
     needs_teacher_on_current = True  # the triples span the whole mixed batch
 
-    def __init__(self, weight: float = 110.0, margin: float = 2e-4, adjust_weight: bool = True, gamma: float = 10.0,
-                 epochs: int | None = None, chunk_elements: int = 2**22):
+    def __init__(
+        self,
+        weight: float = 110.0,
+        margin: float = 2e-4,
+        adjust_weight: bool = True,
+        gamma: float = 10.0,
+        epochs: int | None = None,
+        chunk_elements: int = 2**22,
+    ):
         if weight < 0:
             raise ConfigError(f"method.distill.weight={weight} must be >= 0 (InCloud: 110).")
         if margin < 0:

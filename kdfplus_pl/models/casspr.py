@@ -86,7 +86,9 @@ class Attention(nn.Module):
             return x.view(b, -1, self.heads, c // self.heads).transpose(1, 2)
 
         mask = None if key_padding_mask is None else ~key_padding_mask[:, None, None, :]
-        y = F.scaled_dot_product_attention(split(self.q(query)), split(self.k(key)), split(self.v(value)), attn_mask=mask)
+        y = F.scaled_dot_product_attention(
+            split(self.q(query)), split(self.k(key)), split(self.v(value)), attn_mask=mask
+        )
         return self.out(y.transpose(1, 2).reshape(b, n, c))
 
 
@@ -146,7 +148,7 @@ class CrossAttentionEncoder(nn.Module):
             g1 = min(b, g0 + group)
             rows = (batch >= g0) & (batch < g1)
             vmax = int(counts[g0:g1].max())
-            index = ((batch[rows] - g0) * vmax + slot[rows])
+            index = (batch[rows] - g0) * vmax + slot[rows]
             v = self._pad(voxels.feats[rows], index, g1 - g0, vmax)
             vp = self._pad(vpos[rows], index, g1 - g0, vmax)
             pad = torch.arange(vmax, device=batch.device)[None, :] >= counts[g0:g1, None]
@@ -221,8 +223,10 @@ class LightweightSelfAttention(nn.Module):
     def forward(self, x: SparseTensor) -> SparseTensor:
         embed = x.manager.cache.get("casspr_position")
         if embed is None:
-            raise RuntimeError("LightweightSelfAttention needs CASSPR's shared coordinate embedding on the "
-                               "coordinate manager (CASSPR.forward registers it)")
+            raise RuntimeError(
+                "LightweightSelfAttention needs CASSPR's shared coordinate embedding on the "
+                "coordinate manager (CASSPR.forward registers it)"
+            )
         position = embed(x)  # the shared coordinate embedding, once per stride
         f = x.feats + self.intra_position(position)
         h, d = self.heads, self.channels // self.heads
@@ -278,7 +282,9 @@ class CASSPR(MinkLoc3D):
         # One coordinate embedding shared by every self-attention layer (as published).
         self.position = _mlp([3, 32, 64, 128, 3]) if self_attention_layers else None
         self.points = PointBranch(planes[0]) if cross_attention else None
-        self.cross = CrossAttentionEncoder(planes[0], cross_heads, cross_ff_dim, cross_layers) if cross_attention else None
+        self.cross = (
+            CrossAttentionEncoder(planes[0], cross_heads, cross_ff_dim, cross_layers) if cross_attention else None
+        )
 
     def _position(self, x: SparseTensor) -> torch.Tensor:
         key = ("casspr_position_at", x.stride)

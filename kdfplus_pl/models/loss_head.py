@@ -18,7 +18,9 @@ from torch import nn
 class LossHead(nn.Module):
     def __init__(self, in_dim: int, hidden: int = 128):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1))
+        self.net = nn.Sequential(
+            nn.Linear(in_dim, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 1)
+        )
 
     def forward(self, gem: torch.Tensor) -> torch.Tensor:
         return self.net(gem).squeeze(-1)

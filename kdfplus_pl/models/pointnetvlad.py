@@ -112,8 +112,9 @@ class STN(nn.Module):
         x = pointwise(x, self.conv2, self.bn2)
         # Max over points, then ReLU: relu(max(y)) == max(relu(y)) (ReLU is monotone), gradients included.
         if isinstance(self.bn3, nn.Identity):  # InCloud's STN: the fused layer, sparse backward
-            x = F.relu(linear_max_over_points(x, self.conv3.weight.reshape(self.conv3.out_channels, -1),
-                                              self.conv3.bias))
+            x = F.relu(
+                linear_max_over_points(x, self.conv3.weight.reshape(self.conv3.out_channels, -1), self.conv3.bias)
+            )
         else:  # BatchNorm between the layer and the max needs the whole (B, P, C) output
             x = F.relu(pointwise(x, self.conv3, self.bn3, relu=False).max(dim=1).values)
         x = F.relu(self.bn4(self.fc1(x)))

@@ -87,9 +87,7 @@ class GeM(nn.Module):
             pooled = x.mean(dim=-1)
         else:
             if mask.shape != (x.shape[0], x.shape[-1]):
-                raise ValueError(
-                    f"mask must be (B, N) = {(x.shape[0], x.shape[-1])}, got {tuple(mask.shape)}"
-                )
+                raise ValueError(f"mask must be (B, N) = {(x.shape[0], x.shape[-1])}, got {tuple(mask.shape)}")
             m = mask.to(x.dtype).unsqueeze(1)  # (B, 1, N)
             count = m.sum(dim=-1).clamp(min=1.0)
             pooled = (x * m).sum(dim=-1) / count
@@ -164,9 +162,7 @@ class NetVLADLoupe(nn.Module):
     def compute_vlad(self, x: torch.Tensor) -> torch.Tensor:
         """Steps 1-4: the L2-normalised VLAD vector ``(B, D*K)``, before projection/gating."""
         if x.dim() != 3 or x.shape[-1] != self.feature_dim:
-            raise ValueError(
-                f"NetVLADLoupe expects (B, N, {self.feature_dim}) features, got {tuple(x.shape)}"
-            )
+            raise ValueError(f"NetVLADLoupe expects (B, N, {self.feature_dim}) features, got {tuple(x.shape)}")
         b, n, _ = x.shape
         k = self.num_clusters
 

@@ -23,8 +23,9 @@ DOMAINS = [
 ]
 
 
-def raw_scan(world_name: str, sensor: str, seed: int, preset: str, scan: int, traversal: int = 0,
-             max_range: float = 25.0) -> np.ndarray:
+def raw_scan(
+    world_name: str, sensor: str, seed: int, preset: str, scan: int, traversal: int = 0, max_range: float = 25.0
+) -> np.ndarray:
     from kdfplus_pl.data.sources.synthetic import SyntheticSource
 
     src = SyntheticSource(world_name, sensor, preset=preset, seed=seed)
@@ -41,8 +42,7 @@ def draw(out: Path, preset: str = "default", scan: int = 40) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(DOMAINS), figsize=(4.2 * len(DOMAINS), 7.5),
-                             gridspec_kw={"height_ratios": [3, 1]})
+    fig, axes = plt.subplots(2, len(DOMAINS), figsize=(4.2 * len(DOMAINS), 7.5), gridspec_kw={"height_ratios": [3, 1]})
     for col, (title, world_name, sensor, seed) in enumerate(DOMAINS):
         p = raw_scan(world_name, sensor, seed, preset, scan)
         top, side = axes[0, col], axes[1, col]

@@ -55,7 +55,7 @@ class Primitives:
     def take(self, keep: np.ndarray) -> Primitives:
         """The primitives where ``keep`` (a mask in :meth:`bounds` order) is true."""
         nb, nc = len(self.box), len(self.cylinder)
-        return Primitives(self.box[keep[:nb]], self.cylinder[keep[nb:nb + nc]], self.crown[keep[nb + nc:]])
+        return Primitives(self.box[keep[:nb]], self.cylinder[keep[nb : nb + nc]], self.crown[keep[nb + nc :]])
 
 
 def _boxes(o: np.ndarray, d: np.ndarray, box: np.ndarray) -> np.ndarray:
@@ -117,8 +117,9 @@ def _crowns(o: np.ndarray, d: np.ndarray, crown: np.ndarray, rng: np.random.Gene
     return out
 
 
-def cast(origin: np.ndarray, dirs: np.ndarray, prims: Primitives, rng: np.random.Generator,
-         max_range: float) -> tuple[np.ndarray, np.ndarray]:
+def cast(
+    origin: np.ndarray, dirs: np.ndarray, prims: Primitives, rng: np.random.Generator, max_range: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Nearest hit of each ray from one ``origin`` (3,) along unit ``dirs`` (R, 3).
 
     Returns (range (R,) float32, inf where nothing is hit within ``max_range``;

@@ -52,14 +52,25 @@ class SensorSpec:
 SENSORS: dict[str, SensorSpec] = {
     # SICK LMS-151 in push-broom (Oxford RobotCar's rear 2-D LiDAR): a 270 deg fan at 1 deg in the
     # vertical cross-track plane, 64 lines over 20 m of trajectory -> 17,344 rays per submap.
-    "sick": SensorSpec(kind="pushbroom", range=50.0, height=1.6, noise=0.012, dropout=0.03, beams=271,
-                       fan=(-135.0, 135.0), lines=64, submap_length=20.0),
+    "sick": SensorSpec(
+        kind="pushbroom",
+        range=50.0,
+        height=1.6,
+        noise=0.012,
+        dropout=0.03,
+        beams=271,
+        fan=(-135.0, 135.0),
+        lines=64,
+        submap_length=20.0,
+    ),
     # Ouster OS1-64 (MulRan's DCC and Riverside): 64 rings over +-16.6 deg, 256 columns -> 16,384 rays.
-    "ouster64": SensorSpec(kind="spinning", range=120.0, height=1.9, noise=0.03, dropout=0.06, beams=64,
-                           columns=256, vfov=(-16.6, 16.6)),
+    "ouster64": SensorSpec(
+        kind="spinning", range=120.0, height=1.9, noise=0.03, dropout=0.06, beams=64, columns=256, vfov=(-16.6, 16.6)
+    ),
     # Velodyne HDL-32E-like: 32 rings from -30.67 to +10.67 deg, 512 columns -> 16,384 rays.
-    "velodyne32": SensorSpec(kind="spinning", range=100.0, height=1.7, noise=0.02, dropout=0.08, beams=32,
-                             columns=512, vfov=(-30.67, 10.67)),
+    "velodyne32": SensorSpec(
+        kind="spinning", range=100.0, height=1.7, noise=0.02, dropout=0.08, beams=32, columns=512, vfov=(-30.67, 10.67)
+    ),
 }
 
 
@@ -78,8 +89,14 @@ def _rot(heading: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
     return (rz @ ry @ rx).astype(np.float32)
 
 
-def _degrade(spec: SensorSpec, t: np.ndarray, label: np.ndarray, hit_xy: np.ndarray, rng: np.random.Generator,
-             water: Water | None) -> tuple[np.ndarray, np.ndarray]:
+def _degrade(
+    spec: SensorSpec,
+    t: np.ndarray,
+    label: np.ndarray,
+    hit_xy: np.ndarray,
+    rng: np.random.Generator,
+    water: Water | None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Dropout (more at long range), no return from water, range noise. Returns (kept mask, noisy range)."""
     ok = np.isfinite(t)
     p_drop = spec.dropout + (1.0 - spec.dropout) * 0.35 * np.minimum(np.where(ok, t, 0) / spec.range, 1.0) ** 2
@@ -94,9 +111,16 @@ def _degrade(spec: SensorSpec, t: np.ndarray, label: np.ndarray, hit_xy: np.ndar
     return ok, noisy
 
 
-def spinning_scan(spec: SensorSpec, prims: Primitives, pose: tuple[float, float, float], rng: np.random.Generator,
-                  max_range: float, ray_scale: float = 1.0, tilt_deg: float = 0.5,
-                  water: Water | None = None) -> np.ndarray:
+def spinning_scan(
+    spec: SensorSpec,
+    prims: Primitives,
+    pose: tuple[float, float, float],
+    rng: np.random.Generator,
+    max_range: float,
+    ray_scale: float = 1.0,
+    tilt_deg: float = 0.5,
+    water: Water | None = None,
+) -> np.ndarray:
     """One revolution from ``pose`` = (x, y, heading); returns (N, 3) float32 in the sensor frame."""
     x0, y0, heading = pose
     cols = _scaled(spec.columns, ray_scale)
@@ -136,8 +160,15 @@ def spinning_scan(spec: SensorSpec, prims: Primitives, pose: tuple[float, float,
     return (d_sensor[ok] * noisy[ok, None]).astype(np.float32)
 
 
-def pushbroom_submap(spec: SensorSpec, prims: Primitives, line_poses: np.ndarray, centre_pose: tuple[float, float, float],
-                     rng: np.random.Generator, max_range: float, water: Water | None = None) -> np.ndarray:
+def pushbroom_submap(
+    spec: SensorSpec,
+    prims: Primitives,
+    line_poses: np.ndarray,
+    centre_pose: tuple[float, float, float],
+    rng: np.random.Generator,
+    max_range: float,
+    water: Water | None = None,
+) -> np.ndarray:
     """Accumulate a 2-D scanner's lines taken at ``line_poses`` (L, 3: x, y, heading) into one submap.
 
     Each line is a fan of ``spec.beams`` rays in the plane normal to the travel direction. The

@@ -97,15 +97,27 @@ class World:
         n = len(s)
         centre, yaw = self._place(s, side, offset)
         yaw = yaw + np.broadcast_to(yaw_extra, (n,))
-        rows = np.stack([centre[:, 0], centre[:, 1], np.cos(yaw), np.sin(yaw),
-                         np.broadcast_to(length, (n,)) / 2, np.broadcast_to(depth, (n,)) / 2,
-                         np.broadcast_to(z0, (n,)), np.broadcast_to(z0, (n,)) + np.broadcast_to(height, (n,))], 1)
+        rows = np.stack(
+            [
+                centre[:, 0],
+                centre[:, 1],
+                np.cos(yaw),
+                np.sin(yaw),
+                np.broadcast_to(length, (n,)) / 2,
+                np.broadcast_to(depth, (n,)) / 2,
+                np.broadcast_to(z0, (n,)),
+                np.broadcast_to(z0, (n,)) + np.broadcast_to(height, (n,)),
+            ],
+            1,
+        )
         self.boxes.append((rows.astype(np.float32), kind))
 
     def add_cars(self, rng, s, side, offset, yaw_extra=0.0) -> None:
         """Parked cars: 3.8-4.9 m long, 1.8 m wide, 1.4-1.9 m tall."""
         n = len(np.atleast_1d(s))
-        self.add_boxes(CAR, s, side, offset, rng.uniform(3.8, 4.9, n), 1.8, rng.uniform(1.4, 1.9, n), yaw_extra=yaw_extra)
+        self.add_boxes(
+            CAR, s, side, offset, rng.uniform(3.8, 4.9, n), 1.8, rng.uniform(1.4, 1.9, n), yaw_extra=yaw_extra
+        )
 
     def add_poles(self, s, side, offset, radius, height) -> None:
         s = np.atleast_1d(np.asarray(s, np.float64))
@@ -113,8 +125,9 @@ class World:
             return
         n = len(s)
         centre, _ = self._place(s, side, offset)
-        rows = np.stack([centre[:, 0], centre[:, 1], np.broadcast_to(radius, (n,)), np.zeros(n),
-                         np.broadcast_to(height, (n,))], 1)
+        rows = np.stack(
+            [centre[:, 0], centre[:, 1], np.broadcast_to(radius, (n,)), np.zeros(n), np.broadcast_to(height, (n,))], 1
+        )
         self.cylinders.append((rows.astype(np.float32), np.full(n, -1)))
 
     def add_trees(self, rng, s, side, offset, crown=(1.5, 3.5), trunk=(2.0, 5.0)) -> None:
@@ -155,8 +168,9 @@ class World:
         s = self.route.arc[i] + (d * tangent).sum(1)
         return np.mod(s, self.route.length), (d * normal).sum(1)
 
-    def repeat_stretches(self, rng: np.random.Generator, share: float, length: float,
-                         jitter: float = 0.0) -> list[tuple[float, float]]:
+    def repeat_stretches(
+        self, rng: np.random.Generator, share: float, length: float, jitter: float = 0.0
+    ) -> list[tuple[float, float]]:
         """Rebuild ``share`` of the loop as copies of one stretch of ``length`` metres: look-alike places.
 
         Every primitive of a target stretch is replaced by the source stretch's, carried along the road by
@@ -184,8 +198,13 @@ class World:
             for s0, t in pairs:
                 sel = np.flatnonzero(np.mod(s - s0, L) < length)
                 sel = sel[rng.random(len(sel)) >= min(0.1 * jitter, 0.5)]
-                moved = self._carry(rows[sel], s[sel] + rng.normal(0, jitter, len(sel)),
-                                    lat[sel] + rng.normal(0, jitter, len(sel)), t - s0, yaw)
+                moved = self._carry(
+                    rows[sel],
+                    s[sel] + rng.normal(0, jitter, len(sel)),
+                    lat[sel] + rng.normal(0, jitter, len(sel)),
+                    t - s0,
+                    yaw,
+                )
                 if moved.shape[1] in (8, 5):  # boxes and cylinders: the height above their base (crowns keep theirs)
                     z0, z1 = (6, 7) if moved.shape[1] == 8 else (3, 4)
                     scale = rng.uniform(1 - 0.1 * jitter, 1 + 0.1 * jitter, len(sel))
@@ -269,8 +288,21 @@ class World:
             dims = np.array([[4.4, 1.8, 1.6], [6.0, 2.4, 2.6], [4.0, 2.0, 1.5], [10.0, 0.1, 2.0]])[kind]
             dims = dims * rng.uniform(0.9, 1.1, (n_new, 3))
             centre, yaw = self._place(s, side, road - 1.2 + np.where(kind == 3, 2.5, 0.0))
-            boxes.append(np.stack([centre[:, 0], centre[:, 1], np.cos(yaw), np.sin(yaw), dims[:, 0] / 2,
-                                   dims[:, 1] / 2, np.zeros(n_new), dims[:, 2]], 1).astype(np.float32))
+            boxes.append(
+                np.stack(
+                    [
+                        centre[:, 0],
+                        centre[:, 1],
+                        np.cos(yaw),
+                        np.sin(yaw),
+                        dims[:, 0] / 2,
+                        dims[:, 1] / 2,
+                        np.zeros(n_new),
+                        dims[:, 2],
+                    ],
+                    1,
+                ).astype(np.float32)
+            )
         # Trees: removed together with their trunk; crowns change size and porosity (season).
         n_trees = self._trees
         felled = rng.random(max(n_trees, 1)) < 0.02 * change
@@ -333,13 +365,29 @@ def _urban_blocks(rng, route) -> World:
         height = rng.uniform(6, 24, n)
         w.add_boxes(BUILDING, s, side, 6.0 + 2.0 + setback + depth / 2, lens, depth, height)
         tower = rng.random(n) < 0.3  # a taller set-back section on some buildings
-        w.add_boxes(BUILDING, s[tower], side, 8.0 + setback[tower] + depth[tower] * 0.75, lens[tower] * 0.6,
-                    depth[tower] * 0.5, height[tower] + rng.uniform(4, 12, tower.sum()))
+        w.add_boxes(
+            BUILDING,
+            s[tower],
+            side,
+            8.0 + setback[tower] + depth[tower] * 0.75,
+            lens[tower] * 0.6,
+            depth[tower] * 0.5,
+            height[tower] + rng.uniform(4, 12, tower.sum()),
+        )
         porch = rng.random(n) < 0.35  # porches, shop fronts and bays in front of the facade
-        w.add_boxes(BUILDING, s[porch] + rng.uniform(-0.3, 0.3, porch.sum()) * lens[porch], side,
-                    8.0 + setback[porch] - 0.9, rng.uniform(2, 6, porch.sum()), 1.8, rng.uniform(2.5, 4, porch.sum()))
+        w.add_boxes(
+            BUILDING,
+            s[porch] + rng.uniform(-0.3, 0.3, porch.sum()) * lens[porch],
+            side,
+            8.0 + setback[porch] - 0.9,
+            rng.uniform(2, 6, porch.sum()),
+            1.8,
+            rng.uniform(2.5, 4, porch.sum()),
+        )
         railings = _poisson_s(rng, L, 2.0)
-        w.add_boxes(WALL, railings, side, 7.6, rng.uniform(3, 12, len(railings)), 0.1, rng.uniform(0.8, 1.2, len(railings)))
+        w.add_boxes(
+            WALL, railings, side, 7.6, rng.uniform(3, 12, len(railings)), 0.1, rng.uniform(0.8, 1.2, len(railings))
+        )
         lamps = _every(rng, L, 25.0)
         w.add_poles(lamps, side, 6.6, 0.12, rng.uniform(6, 8, len(lamps)))
         signs = _poisson_s(rng, L, 3.0)
@@ -362,9 +410,16 @@ def _campus(rng, route) -> World:
         depth = rng.uniform(12, 30, n)
         w.add_boxes(BUILDING, s, side, 4.0 + rng.uniform(8, 28, n) + depth / 2, lens, depth, rng.uniform(6, 18, n))
         wing = rng.random(n) < 0.4  # an annex at an angle
-        w.add_boxes(BUILDING, s[wing] + lens[wing] * 0.4, side, 4.0 + rng.uniform(8, 14, wing.sum()),
-                    rng.uniform(8, 16, wing.sum()), rng.uniform(8, 14, wing.sum()), rng.uniform(4, 9, wing.sum()),
-                    yaw_extra=rng.uniform(-0.5, 0.5, wing.sum()))
+        w.add_boxes(
+            BUILDING,
+            s[wing] + lens[wing] * 0.4,
+            side,
+            4.0 + rng.uniform(8, 14, wing.sum()),
+            rng.uniform(8, 16, wing.sum()),
+            rng.uniform(8, 14, wing.sum()),
+            rng.uniform(4, 9, wing.sum()),
+            yaw_extra=rng.uniform(-0.5, 0.5, wing.sum()),
+        )
         rows_on = rng.random() < 0.8
         if rows_on:  # an avenue of trees along this side
             ts = _every(rng, L, rng.uniform(8, 14), jitter=0.1)
@@ -384,8 +439,15 @@ def _campus(rng, route) -> World:
         kerb = _poisson_s(rng, L, 1.5)
         w.add_cars(rng, kerb, side, 4.0 - 1.1)
         small = _poisson_s(rng, L, 2.0)
-        w.add_boxes(SMALL, small, side, rng.uniform(5, 9, len(small)), rng.uniform(1, 3, len(small)), 0.8,
-                    rng.uniform(1, 1.5, len(small)))
+        w.add_boxes(
+            SMALL,
+            small,
+            side,
+            rng.uniform(5, 9, len(small)),
+            rng.uniform(1, 3, len(small)),
+            0.8,
+            rng.uniform(1, 1.5, len(small)),
+        )
     return w
 
 
@@ -421,8 +483,16 @@ def _riverside(rng, route) -> World:
     bushes = _poisson_s(rng, L, 4.0)
     w.add_bushes(rng, bushes, -1.0, rng.uniform(4.5, 7, len(bushes)))
     sheds = _poisson_s(rng, L, 0.6)
-    w.add_boxes(BUILDING, sheds, 1.0, rng.uniform(9, 22, len(sheds)), rng.uniform(4, 9, len(sheds)),
-                rng.uniform(3, 6, len(sheds)), rng.uniform(2.5, 5, len(sheds)), yaw_extra=rng.uniform(-0.4, 0.4, len(sheds)))
+    w.add_boxes(
+        BUILDING,
+        sheds,
+        1.0,
+        rng.uniform(9, 22, len(sheds)),
+        rng.uniform(4, 9, len(sheds)),
+        rng.uniform(3, 6, len(sheds)),
+        rng.uniform(2.5, 5, len(sheds)),
+        yaw_extra=rng.uniform(-0.4, 0.4, len(sheds)),
+    )
     poles = _every(rng, L, 45.0)
     w.add_poles(poles, 1.0, 4.5, 0.15, rng.uniform(7, 9, len(poles)))
     benches = _poisson_s(rng, L, 1.5)
@@ -445,11 +515,19 @@ def _suburb(rng, route) -> World:
         setback = rng.uniform(5, 9, n)
         off = 4.5 + 1.8 + setback + depth / 2
         shift = rng.uniform(-2, 2, n)
-        w.add_boxes(BUILDING, s + shift, side, off, house_l, depth, rng.uniform(5, 8.5, n),
-                    yaw_extra=rng.normal(0, 0.05, n))
+        w.add_boxes(
+            BUILDING, s + shift, side, off, house_l, depth, rng.uniform(5, 8.5, n), yaw_extra=rng.normal(0, 0.05, n)
+        )
         garage = rng.random(n) < 0.35
-        w.add_boxes(BUILDING, s[garage] + shift[garage] + house_l[garage] / 2 + 2.2, side,
-                    4.5 + 1.8 + setback[garage] + 3.0, 4.0, 6.0, 3.0)
+        w.add_boxes(
+            BUILDING,
+            s[garage] + shift[garage] + house_l[garage] / 2 + 2.2,
+            side,
+            4.5 + 1.8 + setback[garage] + 3.0,
+            4.0,
+            6.0,
+            3.0,
+        )
         boundary = rng.random(n)
         fence, hedge = boundary < 0.45, (boundary >= 0.45) & (boundary < 0.7)
         w.add_boxes(WALL, s[fence] + 1.5, side, 4.5 + 1.8, lot[fence] - 3.5, 0.08, rng.uniform(1.0, 1.5, fence.sum()))
@@ -457,7 +535,9 @@ def _suburb(rng, route) -> World:
         garden = _poisson_s(rng, L, 6.0)
         w.add_trees(rng, garden, side, rng.uniform(7, 22, len(garden)), crown=(1.8, 4), trunk=(2, 4.5))
         drive = rng.random(n) < 0.5  # cars in driveways, nose to the street
-        w.add_cars(rng, s[drive] - lot[drive] / 2 + 2.0, side, rng.uniform(7.5, 9.5, drive.sum()), yaw_extra=math.pi / 2)
+        w.add_cars(
+            rng, s[drive] - lot[drive] / 2 + 2.0, side, rng.uniform(7.5, 9.5, drive.sum()), yaw_extra=math.pi / 2
+        )
         street = _poisson_s(rng, L, 2.5)
         w.add_cars(rng, street, side, 4.5 - 1.1)
         boxes = _poisson_s(rng, L, 3.0)

@@ -55,16 +55,19 @@ def _load(reader: str, path: str, num_points: int) -> np.ndarray:
     return READERS[reader](path)
 
 
-def _chunk_job(files: list[ScanFile], reader: str, pre: PreprocessConfig | None, num_points: int,
-               seed: int) -> np.ndarray:
+def _chunk_job(
+    files: list[ScanFile], reader: str, pre: PreprocessConfig | None, num_points: int, seed: int
+) -> np.ndarray:
     """Read (and preprocess, unless ``pre`` is None: the files are prepared clouds) one chunk of scans."""
     out = np.empty((len(files), num_points, 3), np.float32)
     for k, f in enumerate(files):
         pts = _load(reader, f.path, num_points)
         if pre is None:
             if len(pts) != num_points:
-                raise DataError(f"scan {f.path} has {len(pts)} points, expected exactly {num_points} "
-                                f"(data.preprocess.num_points): this source's files are already prepared clouds.")
+                raise DataError(
+                    f"scan {f.path} has {len(pts)} points, expected exactly {num_points} "
+                    f"(data.preprocess.num_points): this source's files are already prepared clouds."
+                )
             # Pre-processed MulRan .npy were scaled by 1/1000, not to [-1, 1]: normalise like every other domain.
             out[k] = normalise_unit(pts, f.path) if reader == "mulran_npy" else pts[:, :3]
         else:
@@ -73,8 +76,13 @@ def _chunk_job(files: list[ScanFile], reader: str, pre: PreprocessConfig | None,
 
 
 def _digest(files: list[ScanFile], reader: str, pre: PreprocessConfig | None, num_points: int, seed: int) -> str:
-    desc = {"files": [(f.key, f.path) for f in files], "reader": reader, "num_points": num_points,
-            "pre": vars(pre) if pre is not None else None, "seed": seed}
+    desc = {
+        "files": [(f.key, f.path) for f in files],
+        "reader": reader,
+        "num_points": num_points,
+        "pre": vars(pre) if pre is not None else None,
+        "seed": seed,
+    }
     return hashlib.sha256(json.dumps(desc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -95,8 +103,9 @@ def default_workers(n_files: int) -> int:
     return min(os.cpu_count() or 1, 8) if n_files >= 4 * CHUNK else 1
 
 
-def run_chunks(fn, args: list[tuple], sizes: list[int], shape: tuple[int, ...], cache: list[Path | None],
-               workers: int, desc: str) -> tuple[list[np.ndarray], int]:
+def run_chunks(
+    fn, args: list[tuple], sizes: list[int], shape: tuple[int, ...], cache: list[Path | None], workers: int, desc: str
+) -> tuple[list[np.ndarray], int]:
     """``fn(*args[k])`` for every chunk k, each a float32 array of shape ``(sizes[k], *shape)``.
 
     A result already saved at ``cache[k]`` is loaded instead of recomputed, so a killed preparation
@@ -131,8 +140,11 @@ def run_chunks(fn, args: list[tuple], sizes: list[int], shape: tuple[int, ...], 
         except BrokenProcessPool:
             # Typically a script that prepares at import time without `if __name__ == "__main__":`,
             # which every spawned worker re-runs. The output does not depend on the workers.
-            log.warning("%s: worker processes failed; preparing the rest in this process (guard a script's top "
-                        "level with `if __name__ == \"__main__\":` to use workers)", desc)
+            log.warning(
+                "%s: worker processes failed; preparing the rest in this process (guard a script's top "
+                'level with `if __name__ == "__main__":` to use workers)',
+                desc,
+            )
     for k in todo:
         if results[k] is None:
             keep(k, fn(*args[k]))
@@ -157,20 +169,31 @@ def preprocess_files(
     if not files:
         raise DataError(f"{desc}: no scan files to prepare. Fix: check the data root and the sequence / run names.")
     t0 = time.perf_counter()
-    chunks = [files[a:a + CHUNK] for a in range(0, len(files), CHUNK)]
+    chunks = [files[a : a + CHUNK] for a in range(0, len(files), CHUNK)]
     work = Path(work_dir) if work_dir is not None else None
     if work is not None:
         work.mkdir(parents=True, exist_ok=True)
-    cache = [work / f"chunk-{k:05d}-{_digest(c, reader, pre, num_points, seed)}.npy" if work else None
-             for k, c in enumerate(chunks)]
+    cache = [
+        work / f"chunk-{k:05d}-{_digest(c, reader, pre, num_points, seed)}.npy" if work else None
+        for k, c in enumerate(chunks)
+    ]
     n_workers = default_workers(len(files)) if workers is None else max(int(workers), 1)
-    results, reused = run_chunks(_chunk_job, [(c, reader, pre, num_points, seed) for c in chunks],
-                                 [len(c) for c in chunks], (num_points, 3), cache, n_workers, desc)
+    results, reused = run_chunks(
+        _chunk_job,
+        [(c, reader, pre, num_points, seed) for c in chunks],
+        [len(c) for c in chunks],
+        (num_points, 3),
+        cache,
+        n_workers,
+        desc,
+    )
     out = np.concatenate(results)
     elapsed = time.perf_counter() - t0
     made = len(files) - reused
-    msg = (f"{desc}: {len(files)} scans ({reused} resumed) in {elapsed:.1f} s, "
-           f"{made / max(elapsed, 1e-9):.1f} scans/s with {n_workers} process(es)")
+    msg = (
+        f"{desc}: {len(files)} scans ({reused} resumed) in {elapsed:.1f} s, "
+        f"{made / max(elapsed, 1e-9):.1f} scans/s with {n_workers} process(es)"
+    )
     tqdm.write(msg)
     log.info(msg)
     return out

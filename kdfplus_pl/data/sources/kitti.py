@@ -65,8 +65,13 @@ class KittiSource:
         self.seed = int(seed)
         self.workers = workers
         first = self.train[0]
-        self.root = find_root(root, subdirs, lambda p: (p / velodyne.format(seq=first)).is_dir(), "KITTI odometry",
-                              f"{velodyne.format(seq=first)}/ and {poses.format(seq=first)}")
+        self.root = find_root(
+            root,
+            subdirs,
+            lambda p: (p / velodyne.format(seq=first)).is_dir(),
+            "KITTI odometry",
+            f"{velodyne.format(seq=first)}/ and {poses.format(seq=first)}",
+        )
 
     def path(self, key: str, seq: str) -> Path:
         return self.root / self.patterns[key].format(seq=seq)
@@ -77,10 +82,19 @@ class KittiSource:
             bins = sorted(p.name for p in self.path("velodyne", seq).glob("*.bin"))
             pose = self.path("poses", seq)
             listing.append([seq, len(bins), bins[:1], bins[-1:], pose.stat().st_size if pose.exists() else -1])
-        return {"kind": self.kind, "root": str(self.root.resolve()), "train_sequences": self.train,
-                "test_sequences": self.test, **self.patterns, "frame_rate": self.frame_rate,
-                "exclusion_s": self.exclusion_s, "frames": self.frames, "sensor_range": self.sensor_range,
-                "seed": self.seed, "listing": hashlib.sha256(json.dumps(listing).encode()).hexdigest()}
+        return {
+            "kind": self.kind,
+            "root": str(self.root.resolve()),
+            "train_sequences": self.train,
+            "test_sequences": self.test,
+            **self.patterns,
+            "frame_rate": self.frame_rate,
+            "exclusion_s": self.exclusion_s,
+            "frames": self.frames,
+            "sensor_range": self.sensor_range,
+            "seed": self.seed,
+            "listing": hashlib.sha256(json.dumps(listing).encode()).hexdigest(),
+        }
 
     @property
     def max_range(self) -> float:
@@ -95,19 +109,25 @@ class KittiSource:
             try:
                 scans.append((int(p.stem), p))
             except ValueError:
-                raise DataError(f"{p}: KITTI scans are named by their frame number (000000.bin); this one is not.") from None
+                raise DataError(
+                    f"{p}: KITTI scans are named by their frame number (000000.bin); this one is not."
+                ) from None
         scans.sort()
         if self.frames is not None:
             scans = [s for s in scans if s[0] in set(self.frames)]
         if not scans:
-            raise DataError(f"{vel} holds no .bin scans{' of the configured frames' if self.frames else ''}. "
-                            "Fix: unpack the velodyne archive of this sequence there.")
+            raise DataError(
+                f"{vel} holds no .bin scans{' of the configured frames' if self.frames else ''}. "
+                "Fix: unpack the velodyne archive of this sequence there."
+            )
         frame = np.asarray([s[0] for s in scans])
         poses = read_pose_table(self.path("poses", seq), 12, "KITTI pose file")
         if frame.max() >= len(poses):
-            raise DataError(f"KITTI pose file {self.path('poses', seq)} has {len(poses)} rows, but {vel} holds frame "
-                            f"{int(frame.max())}: the pose file is shorter than the scan list. Fix: use the pose "
-                            "file of this sequence.")
+            raise DataError(
+                f"KITTI pose file {self.path('poses', seq)} has {len(poses)} rows, but {vel} holds frame "
+                f"{int(frame.max())}: the pose file is shorter than the scan list. Fix: use the pose "
+                "file of this sequence."
+            )
         times_path = self.path("times", seq)
         if times_path.is_file():
             times = read_pose_table(times_path, 1, "KITTI times file")[:, 0]
@@ -124,6 +144,14 @@ class KittiSource:
     def build(self, preprocess, work_dir: str | Path | None = None) -> dict[str, np.ndarray]:
         seqs = {s: self.read_sequence(s) for s in dict.fromkeys(self.train + self.test)}
         files, arrays = sequence_arrays(seqs, self.train, self.test, self.exclusion_s)
-        arrays["clouds"] = preprocess_files(files, "kitti", preprocess, preprocess.num_points, seed=self.seed,
-                                            work_dir=work_dir, workers=self.workers, desc="preparing KITTI")
+        arrays["clouds"] = preprocess_files(
+            files,
+            "kitti",
+            preprocess,
+            preprocess.num_points,
+            seed=self.seed,
+            work_dir=work_dir,
+            workers=self.workers,
+            desc="preparing KITTI",
+        )
         return arrays

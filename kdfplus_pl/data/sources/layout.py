@@ -19,18 +19,24 @@ def find_root(root: str | Path | None, subdirs: Iterable[str], marker, what: str
     dataset's own folder.
     """
     if root is None or str(root) in ("", "None", "???"):
-        raise ConfigError(f"{what}: no data root given. Fix: pass data_root=/path/to/datasets, the folder that "
-                          f"holds the dataset ({hint}), or set KDFPLUS_DATA_ROOT.")
+        raise ConfigError(
+            f"{what}: no data root given. Fix: pass data_root=/path/to/datasets, the folder that "
+            f"holds the dataset ({hint}), or set KDFPLUS_DATA_ROOT."
+        )
     base = Path(str(root)).expanduser()
     if not base.is_dir():
-        raise DataError(f"{what}: data root {base} does not exist or is not a folder. Fix: pass data_root= the "
-                        f"folder that holds the dataset ({hint}).")
+        raise DataError(
+            f"{what}: data root {base} does not exist or is not a folder. Fix: pass data_root= the "
+            f"folder that holds the dataset ({hint})."
+        )
     tried = [base / s for s in subdirs] + [base]
     for c in tried:
         if c.is_dir() and marker(c):
             return c
-    raise DataError(f"{what}: none of {', '.join(str(t) for t in tried)} has the expected layout ({hint}). "
-                    "Fix: point data_root at the folder that holds it.")
+    raise DataError(
+        f"{what}: none of {', '.join(str(t) for t in tried)} has the expected layout ({hint}). "
+        "Fix: point data_root at the folder that holds it."
+    )
 
 
 def child_ci(parent: Path, name: str) -> Path | None:
@@ -47,11 +53,15 @@ def child_ci(parent: Path, name: str) -> Path | None:
     return None
 
 
-def read_location_csv(path: Path, columns: Sequence[str] = ("timestamp", "northing", "easting")) -> dict[str, list[str]]:
+def read_location_csv(
+    path: Path, columns: Sequence[str] = ("timestamp", "northing", "easting")
+) -> dict[str, list[str]]:
     """A PointNetVLAD locations / centroids CSV as columns of strings (timestamps stay exact)."""
     if not path.is_file():
-        raise DataError(f"location file {path} is missing. Fix: every run folder needs it next to its submap "
-                        f"folder (PointNetVLAD benchmark layout), or drop the run folder.")
+        raise DataError(
+            f"location file {path} is missing. Fix: every run folder needs it next to its submap "
+            f"folder (PointNetVLAD benchmark layout), or drop the run folder."
+        )
     try:
         with open(path, newline="") as f:
             rows = list(csv.reader(f))
@@ -62,8 +72,10 @@ def read_location_csv(path: Path, columns: Sequence[str] = ("timestamp", "northi
     header = [h.strip() for h in rows[0]]
     missing = [c for c in columns if c not in header]
     if missing:
-        raise DataError(f"location file {path} has columns {header}, missing {missing}: expected a header "
-                        f"{','.join(columns)} (PointNetVLAD benchmark format).")
+        raise DataError(
+            f"location file {path} has columns {header}, missing {missing}: expected a header "
+            f"{','.join(columns)} (PointNetVLAD benchmark format)."
+        )
     cols = {c: [] for c in columns}
     for line, r in enumerate(rows[1:], start=2):
         if not r:
@@ -154,8 +166,12 @@ def sequence_name(seq: Any) -> str:
     return f"{seq:02d}" if isinstance(seq, int) and not isinstance(seq, bool) else str(seq)
 
 
-def sequence_arrays(sequences: dict[str, tuple[list, np.ndarray, np.ndarray]], train: Sequence[str],
-                    test: Sequence[str], exclusion_s: float) -> tuple[list, dict[str, Any]]:
+def sequence_arrays(
+    sequences: dict[str, tuple[list, np.ndarray, np.ndarray]],
+    train: Sequence[str],
+    test: Sequence[str],
+    exclusion_s: float,
+) -> tuple[list, dict[str, Any]]:
     """Store arrays of single-session sources (MulRan, KITTI) from per-sequence (files, positions, seconds).
 
     Every frame of a training sequence trains; every frame of a test sequence is in its
@@ -173,7 +189,12 @@ def sequence_arrays(sequences: dict[str, tuple[list, np.ndarray, np.ndarray]], t
         parts["group"].append(np.full(n, list(test).index(name) if name in test else 0, np.int32))
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     return files, {
-        "positions": cat["pos"], "runs": cat["run"], "timestamps": cat["t"], "train_mask": cat["train"],
-        "eval_mask": cat["eval"], "query_mask": cat["eval"], "eval_group": cat["group"],
+        "positions": cat["pos"],
+        "runs": cat["run"],
+        "timestamps": cat["t"],
+        "train_mask": cat["train"],
+        "eval_mask": cat["eval"],
+        "query_mask": cat["eval"],
+        "eval_group": cat["group"],
         "evaluation": {"kind": "single_session", "exclusion_s": float(exclusion_s), "groups": list(test)},
     }

@@ -107,8 +107,10 @@ def load_pickle(path: str | Path) -> Any:
     except DataError:
         raise
     except Exception as exc:  # truncated or not a pickle: every unpickling failure is the file's fault
-        raise DataError(f"pickle {p} ({len(data)} bytes) could not be read: {type(exc).__name__}: {exc}. The file "
-                        "is truncated, corrupt or not a pickle; regenerate it.") from None
+        raise DataError(
+            f"pickle {p} ({len(data)} bytes) could not be read: {type(exc).__name__}: {exc}. The file "
+            "is truncated, corrupt or not a pickle; regenerate it."
+        ) from None
 
 
 def _reader_for(paths: list[str], source: str) -> str:
@@ -117,19 +119,30 @@ def _reader_for(paths: list[str], source: str) -> str:
         return "pointnetvlad"
     if exts == {".npy"}:
         return "mulran_npy"
-    raise DataError(f"{source}: scan files have extensions {sorted(exts)}; expected all .bin (PointNetVLAD "
-                    "submaps) or all .npy (pre-processed MulRan).")
+    raise DataError(
+        f"{source}: scan files have extensions {sorted(exts)}; expected all .bin (PointNetVLAD "
+        "submaps) or all .npy (pre-processed MulRan)."
+    )
 
 
 class LegacyPickleSource:
     kind = "legacy_pickle"
 
-    def __init__(self, train_pickle: str, database_pickle: str, query_pickle: str | None = None,
-                 dataset_root: str | None = None, exclusion_s: float = 90.0, workers: int | None = None):
+    def __init__(
+        self,
+        train_pickle: str,
+        database_pickle: str,
+        query_pickle: str | None = None,
+        dataset_root: str | None = None,
+        exclusion_s: float = 90.0,
+        workers: int | None = None,
+    ):
         if not train_pickle or not database_pickle:
-            raise ConfigError("legacy_pickle source: train_pickle and database_pickle are required (the "
-                              "*_train_queries.pickle and *_evaluation_database.pickle files; query_pickle for "
-                              "multi-session evaluation).")
+            raise ConfigError(
+                "legacy_pickle source: train_pickle and database_pickle are required (the "
+                "*_train_queries.pickle and *_evaluation_database.pickle files; query_pickle for "
+                "multi-session evaluation)."
+            )
         self.paths = {"train": str(train_pickle), "database": database_pickle, "query": query_pickle}
         self.dataset_root = dataset_root
         self.exclusion_s = float(exclusion_s)
@@ -142,8 +155,13 @@ class LegacyPickleSource:
                 if not Path(p).is_file():
                     raise DataError(f"pickle {p} does not exist. Fix: check source.{k}_pickle.")
                 digests[k] = hashlib.sha256(Path(p).read_bytes()).hexdigest()
-        return {"kind": self.kind, "pickles": self.paths, "sha256": digests, "dataset_root": self.dataset_root,
-                "exclusion_s": self.exclusion_s}
+        return {
+            "kind": self.kind,
+            "pickles": self.paths,
+            "sha256": digests,
+            "dataset_root": self.dataset_root,
+            "exclusion_s": self.exclusion_s,
+        }
 
     @property
     def max_range(self) -> None:
@@ -158,8 +176,10 @@ class LegacyPickleSource:
         src = self.paths["train"]
         tuples = load_pickle(src)
         if not isinstance(tuples, dict) or not tuples:
-            raise DataError(f"pickle {src} holds a {type(tuples).__name__}, expected a non-empty dict of training "
-                            "tuples (InCloud *_train_queries.pickle).")
+            raise DataError(
+                f"pickle {src} holds a {type(tuples).__name__}, expected a non-empty dict of training "
+                "tuples (InCloud *_train_queries.pickle)."
+            )
         files, pos, ts = [], [], []
         for key in sorted(tuples):
             t = tuples[key]
@@ -197,11 +217,16 @@ class LegacyPickleSource:
         queries = self._runs("query") if self.paths["query"] else None
         single = queries is None
         if queries is not None and len(queries) != len(db):
-            raise DataError(f"pickle {self.paths['query']} has {len(queries)} runs but {self.paths['database']} has "
-                            f"{len(db)}: they must come from the same generation run.")
+            raise DataError(
+                f"pickle {self.paths['query']} has {len(queries)} runs but {self.paths['database']} has "
+                f"{len(db)}: they must come from the same generation run."
+            )
         if single:
-            evaluation = {"kind": "single_session", "exclusion_s": self.exclusion_s,
-                          "groups": [f"run{r}" for r in range(len(db))]}
+            evaluation = {
+                "kind": "single_session",
+                "exclusion_s": self.exclusion_s,
+                "groups": [f"run{r}" for r in range(len(db))],
+            }
         for r, entries in enumerate(db):
             q_paths = {str(e["query"]) for e in queries[r].values()} if queries is not None else None
             for key in sorted(entries):
@@ -211,17 +236,34 @@ class LegacyPickleSource:
                     pos_l.append(np.asarray([[e["northing"], e["easting"]]], np.float64))
                     ts_l.append(np.asarray([float(e["timestamp"]) if single else float(e.get("timestamp", 0))]))
                 except KeyError as exc:
-                    raise DataError(f"pickle {self.paths['database']}, run {r}, entry {key}: missing field "
-                                    f"{exc}{' (single-session evaluation needs timestamps)' if single else ''}.") from None
+                    raise DataError(
+                        f"pickle {self.paths['database']}, run {r}, entry {key}: missing field "
+                        f"{exc}{' (single-session evaluation needs timestamps)' if single else ''}."
+                    ) from None
                 runs.append(np.asarray([r + 1], np.int32))
                 ev_mask.append(np.ones(1, bool))
                 q_mask.append(np.asarray([single or str(e["query"]) in q_paths]))
                 group.append(np.asarray([r if single else 0], np.int32))
         reader = _reader_for([f.path for f in files], self.paths["train"])
-        clouds = preprocess_files(files, reader, None, preprocess.num_points, work_dir=work_dir,
-                                  workers=self.workers, desc="reading legacy-pickle scans")
+        clouds = preprocess_files(
+            files,
+            reader,
+            None,
+            preprocess.num_points,
+            work_dir=work_dir,
+            workers=self.workers,
+            desc="reading legacy-pickle scans",
+        )
         train_mask = np.zeros(len(files), bool)
         train_mask[:n_train] = True
-        return {"clouds": clouds, "positions": np.concatenate(pos_l), "runs": np.concatenate(runs),
-                "timestamps": np.concatenate(ts_l), "train_mask": train_mask, "eval_mask": np.concatenate(ev_mask),
-                "query_mask": np.concatenate(q_mask), "eval_group": np.concatenate(group), "evaluation": evaluation}
+        return {
+            "clouds": clouds,
+            "positions": np.concatenate(pos_l),
+            "runs": np.concatenate(runs),
+            "timestamps": np.concatenate(ts_l),
+            "train_mask": train_mask,
+            "eval_mask": np.concatenate(ev_mask),
+            "query_mask": np.concatenate(q_mask),
+            "eval_group": np.concatenate(group),
+            "evaluation": evaluation,
+        }

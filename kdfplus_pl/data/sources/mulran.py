@@ -81,9 +81,13 @@ class MulRanSource:
         self.sensor_range = float(sensor_range)
         self.seed = int(seed)
         self.workers = workers
-        self.root = find_root(root, subdirs, lambda p: self._sequence_dir(p, self.train[0]) is not None,
-                              f"MulRan {self.env}", f"{self.env}01/Ouster + global_pose.csv, or "
-                              f"{self.env}/{self.env}_01/Ouster + scan_poses.csv")
+        self.root = find_root(
+            root,
+            subdirs,
+            lambda p: self._sequence_dir(p, self.train[0]) is not None,
+            f"MulRan {self.env}",
+            f"{self.env}01/Ouster + global_pose.csv, or {self.env}/{self.env}_01/Ouster + scan_poses.csv",
+        )
 
     # ---------------------------------------------------------------- layout
     def _sequence_dir(self, base: Path, seq: str) -> tuple[Path, str] | None:
@@ -103,9 +107,11 @@ class MulRanSource:
     def sequence(self, seq: str) -> tuple[Path, str]:
         found = self._sequence_dir(self.root, seq)
         if found is None:
-            raise DataError(f"{self.where}: sequence {seq} not found under {self.root} (looked for "
-                            f"{self.env}{seq}/Ouster + global_pose.csv and {self.env}/{self.env}_{seq}/Ouster + "
-                            "scan_poses.csv). Fix: check the data root and the sequence names.")
+            raise DataError(
+                f"{self.where}: sequence {seq} not found under {self.root} (looked for "
+                f"{self.env}{seq}/Ouster + global_pose.csv and {self.env}/{self.env}_{seq}/Ouster + "
+                "scan_poses.csv). Fix: check the data root and the sequence names."
+            )
         return found
 
     def describe(self) -> dict[str, Any]:
@@ -114,11 +120,20 @@ class MulRanSource:
             d, lay = self.sequence(seq)
             bins = sorted(p.name for p in (d / "Ouster").glob("*.bin"))
             listing.append([seq, lay, len(bins), bins[:1], bins[-1:], (d / _POSE_FILES[lay]).stat().st_size])
-        return {"kind": self.kind, "root": str(self.root.resolve()), "environment": self.env,
-                "train_sequences": self.train, "test_sequences": self.test, "layout": self.layout,
-                "pose_tolerance_s": self.tolerance, "exclusion_s": self.exclusion_s, "exclude_scans": self.exclude,
-                "sensor_range": self.sensor_range, "seed": self.seed,
-                "listing": hashlib.sha256(json.dumps(listing).encode()).hexdigest()}
+        return {
+            "kind": self.kind,
+            "root": str(self.root.resolve()),
+            "environment": self.env,
+            "train_sequences": self.train,
+            "test_sequences": self.test,
+            "layout": self.layout,
+            "pose_tolerance_s": self.tolerance,
+            "exclusion_s": self.exclusion_s,
+            "exclude_scans": self.exclude,
+            "sensor_range": self.sensor_range,
+            "seed": self.seed,
+            "listing": hashlib.sha256(json.dumps(listing).encode()).hexdigest(),
+        }
 
     @property
     def max_range(self) -> float:
@@ -132,8 +147,10 @@ class MulRanSource:
             try:
                 bins.append((int(p.stem), p))
             except ValueError:
-                raise DataError(f"{p}: MulRan scan files are named by their nanosecond timestamp "
-                                f"(e.g. 1567496784952532897.bin); this one is not.") from None
+                raise DataError(
+                    f"{p}: MulRan scan files are named by their nanosecond timestamp "
+                    f"(e.g. 1567496784952532897.bin); this one is not."
+                ) from None
         bins.sort()
         if not bins:
             raise DataError(f"{d / 'Ouster'} holds no .bin scans. Fix: unpack the sequence's Ouster archive there.")
@@ -145,7 +162,8 @@ class MulRanSource:
                     f"MulRan pose file {d / 'scan_poses.csv'} has {len(poses)} rows but {d / 'Ouster'} holds "
                     f"{len(bins)} scans; the InCloud layout pairs them by index, so the pose file is "
                     f"{'shorter' if len(poses) < len(bins) else 'longer'} than the scan list. Fix: regenerate "
-                    "scan_poses.csv for exactly these scans, or use the official layout (global_pose.csv).")
+                    "scan_poses.csv for exactly these scans, or use the official layout (global_pose.csv)."
+                )
             rows, ok = np.arange(len(bins)), np.ones(len(bins), bool)
         else:
             rows, ok = match_timestamps(stamps * 1e-9, poses[:, 0] * 1e-9, self.tolerance)
@@ -153,10 +171,16 @@ class MulRanSource:
                 raise DataError(
                     f"MulRan pose file {d / 'global_pose.csv'}: only {int(ok.sum())} of {len(bins)} scans have a "
                     f"pose within {self.tolerance} s. Fix: check that the file belongs to {d.name} and that its "
-                    "first column is the nanosecond timestamp.")
+                    "first column is the nanosecond timestamp."
+                )
             if not ok.all():
-                log.warning("%s: %d of %d scans have no pose within %.3f s and are dropped", d.name,
-                            int((~ok).sum()), len(bins), self.tolerance)
+                log.warning(
+                    "%s: %d of %d scans have no pose within %.3f s and are dropped",
+                    d.name,
+                    int((~ok).sum()),
+                    len(bins),
+                    self.tolerance,
+                )
         keep = ok & ~np.isin(stamps, self.exclude)
         pos = poses[rows][:, [4, 8]]  # translation x, y of the 3x4 pose (after the timestamp column)
         # The key (it seeds the scan's preprocessing) does not depend on the layout: both give the same store.
@@ -166,6 +190,14 @@ class MulRanSource:
     def build(self, preprocess, work_dir: str | Path | None = None) -> dict[str, np.ndarray]:
         seqs = {s: self.read_sequence(s) for s in dict.fromkeys(self.train + self.test)}
         files, arrays = sequence_arrays(seqs, self.train, self.test, self.exclusion_s)
-        arrays["clouds"] = preprocess_files(files, "mulran", preprocess, preprocess.num_points, seed=self.seed,
-                                            work_dir=work_dir, workers=self.workers, desc=f"preparing {self.env}")
+        arrays["clouds"] = preprocess_files(
+            files,
+            "mulran",
+            preprocess,
+            preprocess.num_points,
+            seed=self.seed,
+            work_dir=work_dir,
+            workers=self.workers,
+            desc=f"preparing {self.env}",
+        )
         return arrays

@@ -59,23 +59,33 @@ class PointNetVladSource:
     ):
         self.where = f"pointnetvlad source ({root})"
         self.cfg = {
-            "train_folder": train_folder, "train_csv": train_csv, "test_folder": test_folder,
-            "test_csv": test_csv, "region_half_width": float(region_half_width), "train_runs": train_runs,
-            "timestamp_scale": float(timestamp_scale), "points_per_submap": int(points_per_submap),
+            "train_folder": train_folder,
+            "train_csv": train_csv,
+            "test_folder": test_folder,
+            "test_csv": test_csv,
+            "region_half_width": float(region_half_width),
+            "train_runs": train_runs,
+            "timestamp_scale": float(timestamp_scale),
+            "points_per_submap": int(points_per_submap),
         }
         self.regions = check_regions(test_regions, self.where)
         self.groups = [dict(g) for g in (groups or [{"name": "all", "runs": None, "queries": "regions"}])]
         for g in self.groups:
             unknown = set(g) - {"name", "runs", "queries"}
             if unknown or "name" not in g:
-                raise ConfigError(f"{self.where}: each entry of groups needs a name (and optionally runs, queries); "
-                                  f"got keys {sorted(g)}.")
+                raise ConfigError(
+                    f"{self.where}: each entry of groups needs a name (and optionally runs, queries); "
+                    f"got keys {sorted(g)}."
+                )
             g.setdefault("runs", None)
             g.setdefault("queries", "regions")
             if g["queries"] not in _QUERY_MODES:
-                raise ConfigError(f"{self.where}: group '{g['name']}' queries={g['queries']!r}; use one of {_QUERY_MODES}.")
-        self.root = find_root(root, subdirs, self._has_runs, "PointNetVLAD benchmark",
-                              f"run folders holding {train_csv} or {test_csv}")
+                raise ConfigError(
+                    f"{self.where}: group '{g['name']}' queries={g['queries']!r}; use one of {_QUERY_MODES}."
+                )
+        self.root = find_root(
+            root, subdirs, self._has_runs, "PointNetVLAD benchmark", f"run folders holding {train_csv} or {test_csv}"
+        )
         self.workers = workers
 
     # ---------------------------------------------------------------- layout
@@ -99,14 +109,18 @@ class PointNetVladSource:
         for item in [spec] if isinstance(spec, (str, int)) else list(spec):
             if isinstance(item, int) and not isinstance(item, bool):
                 if not 0 <= item < len(runs):
-                    raise DataError(f"{self.where}: {what} names run index {item}, but {self.root} holds "
-                                    f"{len(runs)} run folders. Fix: check the data root or the run list.")
+                    raise DataError(
+                        f"{self.where}: {what} names run index {item}, but {self.root} holds "
+                        f"{len(runs)} run folders. Fix: check the data root or the run list."
+                    )
                 chosen = [runs[item]]
             else:
                 chosen = [str(item)] if str(item) in runs else [r for r in runs if r.startswith(str(item))]
                 if not chosen:
-                    raise DataError(f"{self.where}: {what} names '{item}', which is neither a run folder of "
-                                    f"{self.root} nor the prefix of one.")
+                    raise DataError(
+                        f"{self.where}: {what} names '{item}', which is neither a run folder of "
+                        f"{self.root} nor the prefix of one."
+                    )
             out.extend(r for r in chosen if r not in out)
         return out
 
@@ -117,9 +131,14 @@ class PointNetVladSource:
             for name in (self.cfg["train_csv"], self.cfg["test_csv"]):
                 p = self.root / r / name
                 listing.append([r, name, p.stat().st_size if p.exists() else -1])
-        return {"kind": self.kind, "root": str(self.root.resolve()), **self.cfg,
-                "test_regions": self.regions.tolist(), "groups": self.groups,
-                "listing": hashlib.sha256(json.dumps(listing).encode()).hexdigest()}
+        return {
+            "kind": self.kind,
+            "root": str(self.root.resolve()),
+            **self.cfg,
+            "test_regions": self.regions.tolist(),
+            "groups": self.groups,
+            "listing": hashlib.sha256(json.dumps(listing).encode()).hexdigest(),
+        }
 
     @property
     def max_range(self) -> None:
@@ -128,11 +147,18 @@ class PointNetVladSource:
     def _read_run(self, run: str, folder: str, csv_name: str) -> tuple[list[ScanFile], np.ndarray, np.ndarray]:
         run_dir = self.root / run
         if not (run_dir / csv_name).is_file():
-            raise DataError(f"run folder {run_dir} has no {csv_name}: it is needed to place its submaps. Fix: "
-                            f"restore it from the benchmark download, or remove the run folder.")
+            raise DataError(
+                f"run folder {run_dir} has no {csv_name}: it is needed to place its submaps. Fix: "
+                f"restore it from the benchmark download, or remove the run folder."
+            )
         cols = read_location_csv(run_dir / csv_name)
-        pos = np.stack([parse_floats(cols["northing"], run_dir / csv_name, "northing"),
-                        parse_floats(cols["easting"], run_dir / csv_name, "easting")], axis=1)
+        pos = np.stack(
+            [
+                parse_floats(cols["northing"], run_dir / csv_name, "northing"),
+                parse_floats(cols["easting"], run_dir / csv_name, "easting"),
+            ],
+            axis=1,
+        )
         t = parse_floats(cols["timestamp"], run_dir / csv_name, "timestamp") * self.cfg["timestamp_scale"]
         files = [ScanFile(str(run_dir / folder / f"{ts}.bin"), f"{run}/{folder}/{ts}.bin") for ts in cols["timestamp"]]
         return files, pos, t
@@ -141,9 +167,11 @@ class PointNetVladSource:
     def build(self, preprocess, work_dir: str | Path | None = None) -> dict[str, np.ndarray]:
         c = self.cfg
         if preprocess.num_points != c["points_per_submap"]:
-            raise ConfigError(f"{self.where}: the benchmark submaps hold {c['points_per_submap']} points each, but "
-                              f"data.preprocess.num_points={preprocess.num_points}. Fix: set "
-                              f"data.preprocess.num_points={c['points_per_submap']} for this domain.")
+            raise ConfigError(
+                f"{self.where}: the benchmark submaps hold {c['points_per_submap']} points each, but "
+                f"data.preprocess.num_points={preprocess.num_points}. Fix: set "
+                f"data.preprocess.num_points={c['points_per_submap']} for this domain."
+            )
         runs = self.runs()
         run_id = {r: i for i, r in enumerate(runs)}
         files: list[ScanFile] = []
@@ -168,12 +196,24 @@ class PointNetVladSource:
                 fs, pos, t = self._read_run(run, c["test_folder"], c["test_csv"])
                 query = True if spec["queries"] == "all" else in_regions(pos, self.regions, c["region_half_width"])
                 add(fs, pos, t, run, False, True, query, g)
-        clouds = preprocess_files(files, "pointnetvlad", None, preprocess.num_points, work_dir=work_dir,
-                                  workers=self.workers, desc=f"reading {self.root.name} submaps")
+        clouds = preprocess_files(
+            files,
+            "pointnetvlad",
+            None,
+            preprocess.num_points,
+            work_dir=work_dir,
+            workers=self.workers,
+            desc=f"reading {self.root.name} submaps",
+        )
         cat = {k: np.concatenate(v) for k, v in parts.items()}
         return {
-            "clouds": clouds, "positions": cat["pos"], "runs": cat["run"], "timestamps": cat["t"],
-            "train_mask": cat["train"], "eval_mask": cat["eval"], "query_mask": cat["query"],
+            "clouds": clouds,
+            "positions": cat["pos"],
+            "runs": cat["run"],
+            "timestamps": cat["t"],
+            "train_mask": cat["train"],
+            "eval_mask": cat["eval"],
+            "query_mask": cat["query"],
             "eval_group": cat["group"],
             "evaluation": {"kind": "multi_session", "groups": [g["name"] for g in self.groups]},
         }

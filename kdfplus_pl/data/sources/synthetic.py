@@ -61,12 +61,29 @@ GENERATOR_VERSION = 2
 #   repeat_share    share of the loop rebuilt as copies of one stretch (look-alike places; World.repeat_stretches)
 #   repeat_length   metres of that stretch
 #   repeat_jitter   metres each copied object moves (heights and presence vary with it): alike, not equal
-_KNOBS = {"scene_change": 0.5, "lateral_offset": 0.5, "heading_noise": 2.0, "reverse_every": 4,
-          "reverse_fraction": 0.2, "reverse_pieces": 1, "ray_scale": 1.0, "mount_yaw": 0.0, "repeat_share": 0.0, "repeat_length": 60.0,
-          "repeat_jitter": 1.5}
+_KNOBS = {
+    "scene_change": 0.5,
+    "lateral_offset": 0.5,
+    "heading_noise": 2.0,
+    "reverse_every": 4,
+    "reverse_fraction": 0.2,
+    "reverse_pieces": 1,
+    "ray_scale": 1.0,
+    "mount_yaw": 0.0,
+    "repeat_share": 0.0,
+    "repeat_length": 60.0,
+    "repeat_jitter": 1.5,
+}
 PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": {"traversals": 3, "scans_per_traversal": 48, "route_length": 400.0, "test_regions": 2,
-             **_KNOBS, "reverse_every": 3, "ray_scale": 0.25},
+    "tiny": {
+        "traversals": 3,
+        "scans_per_traversal": 48,
+        "route_length": 400.0,
+        "test_regions": 2,
+        **_KNOBS,
+        "reverse_every": 3,
+        "ray_scale": 0.25,
+    },
     "default": {"traversals": 4, "scans_per_traversal": 250, "route_length": 1000.0, "test_regions": 2, **_KNOBS},
     "large": {"traversals": 6, "scans_per_traversal": 500, "route_length": 2500.0, "test_regions": 4, **_KNOBS},
 }
@@ -93,8 +110,16 @@ class SyntheticSource:
 
     kind = "synthetic"
 
-    def __init__(self, world: str, sensor: str, preset: str = "default", seed: int = 0,
-                 workers: int | None = None, generator: int | None = None, **overrides: Any):
+    def __init__(
+        self,
+        world: str,
+        sensor: str,
+        preset: str = "default",
+        seed: int = 0,
+        workers: int | None = None,
+        generator: int | None = None,
+        **overrides: Any,
+    ):
         for key, table in (("world", LAYOUTS), ("sensor", SENSORS), ("preset", PRESETS)):
             value = {"world": world, "sensor": sensor, "preset": preset}[key]
             if value not in table:
@@ -106,8 +131,10 @@ class SyntheticSource:
             )
         generator = GENERATOR_VERSION if generator is None else generator  # None: the newest
         if generator not in GENERATOR_CHANGES:
-            raise ConfigError(f"synthetic source: generator={generator!r} is unknown. Choose one of "
-                              f"{sorted(GENERATOR_CHANGES)} (data.generator, or source.generator per domain).")
+            raise ConfigError(
+                f"synthetic source: generator={generator!r} is unknown. Choose one of "
+                f"{sorted(GENERATOR_CHANGES)} (data.generator, or source.generator per domain)."
+            )
         self.generator = int(generator)
         self.sensor: SensorSpec = SENSORS[sensor]
         self.sizes = {**preset_sizes(preset, self.generator), **overrides}
@@ -118,16 +145,23 @@ class SyntheticSource:
         if not 0.0 <= float(self.sizes["reverse_fraction"]) <= 1.0:
             raise ConfigError("synthetic source: reverse_fraction must be within [0, 1].")
         if not (isinstance(self.sizes["reverse_pieces"], int) and self.sizes["reverse_pieces"] >= 1):
-            raise ConfigError(f"synthetic source: reverse_pieces={self.sizes['reverse_pieces']!r} must be an integer "
-                              ">= 1 (how many stretches share reverse_fraction of the loop).")
+            raise ConfigError(
+                f"synthetic source: reverse_pieces={self.sizes['reverse_pieces']!r} must be an integer "
+                ">= 1 (how many stretches share reverse_fraction of the loop)."
+            )
         self.names = {"world": world, "sensor": sensor, "preset": preset}
         self.seed = int(seed)
         self.workers = workers  # not part of the fingerprint: the output does not depend on it
 
     def describe(self) -> dict[str, Any]:
-        return {"kind": self.kind, **self.names, "seed": self.seed, "sizes": self.sizes,
-                "sensor_spec": asdict(self.sensor),
-                "generator_version": self.generator}
+        return {
+            "kind": self.kind,
+            **self.names,
+            "seed": self.seed,
+            "sizes": self.sizes,
+            "sensor_spec": asdict(self.sensor),
+            "generator_version": self.generator,
+        }
 
     def fingerprint(self) -> str:
         return hashlib.sha256(json.dumps(self.describe(), sort_keys=True).encode()).hexdigest()
@@ -138,11 +172,16 @@ class SyntheticSource:
 
     # ---------------------------------------------------------------- layout
     def world(self) -> World:
-        world = make_world(self.names["world"], float(self.sizes["route_length"]),
-                           np.random.default_rng([self.seed, 12345]))
+        world = make_world(
+            self.names["world"], float(self.sizes["route_length"]), np.random.default_rng([self.seed, 12345])
+        )
         if float(self.sizes["repeat_share"]) > 0:  # its own generator: without copies the world is unchanged
-            world.repeat_stretches(np.random.default_rng([self.seed, 31337]), float(self.sizes["repeat_share"]),
-                                   float(self.sizes["repeat_length"]), float(self.sizes["repeat_jitter"]))
+            world.repeat_stretches(
+                np.random.default_rng([self.seed, 31337]),
+                float(self.sizes["repeat_share"]),
+                float(self.sizes["repeat_length"]),
+                float(self.sizes["repeat_jitter"]),
+            )
         return world
 
     def trajectory(self, world: World, t: int) -> dict[str, np.ndarray]:
@@ -159,13 +198,21 @@ class SyntheticSource:
             starts = start + np.arange(pieces) * L / pieces
             reversed_ = (np.mod(s[:, None] - starts[None], L) <= sz["reverse_fraction"] * L / pieces).any(axis=1)
         lane = np.where(reversed_, -1.0, 1.0) * -_LANE  # keep right: the other lane when driving the other way
-        lateral = (lane + rng.normal(0, sz["lateral_offset"]) +
-                   0.5 * sz["lateral_offset"] * np.sin(s / 37.0 + rng.uniform(0, 2 * math.pi)))
+        lateral = (
+            lane
+            + rng.normal(0, sz["lateral_offset"])
+            + 0.5 * sz["lateral_offset"] * np.sin(s / 37.0 + rng.uniform(0, 2 * math.pi))
+        )
         pos, tangent, normal = world.route.frame(s)
         heading = np.arctan2(tangent[:, 1], tangent[:, 0]) + np.where(reversed_, math.pi, 0.0)
         heading = heading + np.radians(rng.normal(0, sz["heading_noise"], n))
-        return {"s": s, "position": pos + normal * lateral[:, None], "heading": heading,
-                "lateral": lateral, "reversed": reversed_}
+        return {
+            "s": s,
+            "position": pos + normal * lateral[:, None],
+            "heading": heading,
+            "lateral": lateral,
+            "reversed": reversed_,
+        }
 
     def test_regions(self, world: World) -> tuple[np.ndarray, float]:
         """Centres (k, 2) of the held-out squares and their half-side (m)."""
@@ -181,14 +228,16 @@ class SyntheticSource:
         """Scan i of traversal t draws from its own generator: the output does not depend on the workers."""
         return np.random.default_rng([self.seed, 777, t, i])
 
-    def simulate(self, world: World, scene, traj: dict[str, np.ndarray], i: int, rng: np.random.Generator,
-                 max_range: float) -> np.ndarray:
+    def simulate(
+        self, world: World, scene, traj: dict[str, np.ndarray], i: int, rng: np.random.Generator, max_range: float
+    ) -> np.ndarray:
         """Raw scan ``i`` of a trajectory (N, 3) in metres, in the vehicle frame."""
         spec, sz = self.sensor, self.sizes
         pose = (float(traj["position"][i, 0]), float(traj["position"][i, 1]), float(traj["heading"][i]))
         if spec.kind == "spinning":
-            return self.mount(spinning_scan(spec, scene, pose, rng, max_range, ray_scale=float(sz["ray_scale"]),
-                                            water=world.water))
+            return self.mount(
+                spinning_scan(spec, scene, pose, rng, max_range, ray_scale=float(sz["ray_scale"]), water=world.water)
+            )
         # Push-broom: lines every submap_length / lines metres along the direction of travel.
         n_lines = max(int(round(spec.lines * float(sz["ray_scale"]))), 4)
         direction = -1.0 if traj["reversed"][i] else 1.0
@@ -236,10 +285,14 @@ class SyntheticSource:
         if work is not None:
             work.mkdir(parents=True, exist_ok=True)
         results, _ = run_chunks(
-            _simulate_chunk, [(self, world, scenes[t], trajs[t], t, idx, preprocess) for t, idx in jobs],
-            [len(idx) for _, idx in jobs], (preprocess.num_points, 3),
-            [work / f"sim-{k:04d}.npy" if work is not None else None for k in range(len(jobs))], workers,
-            f"simulating {self.names['world']} ({self.names['sensor']})")
+            _simulate_chunk,
+            [(self, world, scenes[t], trajs[t], t, idx, preprocess) for t, idx in jobs],
+            [len(idx) for _, idx in jobs],
+            (preprocess.num_points, 3),
+            [work / f"sim-{k:04d}.npy" if work is not None else None for k in range(len(jobs))],
+            workers,
+            f"simulating {self.names['world']} ({self.names['sensor']})",
+        )
         clouds = np.zeros((n_trav * n_scan, preprocess.num_points, 3), np.float32)
         for (t, idx), out in zip(jobs, results):
             clouds[t * n_scan + np.asarray(idx)] = out
@@ -249,8 +302,10 @@ class SyntheticSource:
         in_test = (box <= half).any(axis=1)
         near_test = (box <= half + _BUFFER).any(axis=1)
         elapsed = time.perf_counter() - t0
-        msg = (f"simulated {self.names['world']} / {self.names['sensor']}: {len(positions)} scans of "
-               f"{self.sensor.rays(float(sz['ray_scale']))} rays in {elapsed:.1f} s ({workers} process(es))")
+        msg = (
+            f"simulated {self.names['world']} / {self.names['sensor']}: {len(positions)} scans of "
+            f"{self.sensor.rays(float(sz['ray_scale']))} rays in {elapsed:.1f} s ({workers} process(es))"
+        )
         tqdm.write(msg)
         log.info(msg)
         return {

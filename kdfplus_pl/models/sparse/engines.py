@@ -33,7 +33,9 @@ ENGINE_NAMES = ("auto", "torch", "spconv")
 
 def check_engine_name(name: str) -> str:
     if name not in ENGINE_NAMES:
-        raise ValueError(f"unknown sparse-convolution engine {name!r}: set backbone.model.engine to torch, spconv or auto")
+        raise ValueError(
+            f"unknown sparse-convolution engine {name!r}: set backbone.model.engine to torch, spconv or auto"
+        )
     return name
 
 

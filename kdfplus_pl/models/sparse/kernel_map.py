@@ -63,7 +63,9 @@ def neighbour_table(manager: CoordinateManager, stride: int, kernel_size: int) -
     return table
 
 
-def cached_pairs(manager: CoordinateManager, stride: int, kernel_size: int) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
+def cached_pairs(
+    manager: CoordinateManager, stride: int, kernel_size: int
+) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
     """Per offset with any match: (offset index, input rows, output rows), built once per forward."""
     key = ("pairs", stride, kernel_size)
     if key not in manager.cache:

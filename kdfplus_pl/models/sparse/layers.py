@@ -16,7 +16,15 @@ from kdfplus_pl.models.pooling import clamp_pow
 from kdfplus_pl.models.sparse.engines import check_engine_name, resolve_engine
 from kdfplus_pl.models.sparse.tensor import SparseTensor
 
-__all__ = ["BasicBlock", "SparseBatchNorm", "SparseConv3d", "SparseConvTranspose3d", "SparseGeM", "SparseReLU", "set_engine"]
+__all__ = [
+    "BasicBlock",
+    "SparseBatchNorm",
+    "SparseConv3d",
+    "SparseConvTranspose3d",
+    "SparseGeM",
+    "SparseReLU",
+    "set_engine",
+]
 
 
 def set_engine(model: nn.Module, engine: str) -> None:
@@ -50,7 +58,9 @@ class SparseConv3d(_EngineModule):
     A 1×1×1 kernel is a per-voxel linear map.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, engine: str = "auto"):
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, engine: str = "auto"
+    ):
         super().__init__(engine)
         if stride not in (1, 2) or (stride == 2 and kernel_size != 2):
             raise ValueError("sparse convolutions here are stride 1 (odd kernel) or kernel 2 / stride 2")
