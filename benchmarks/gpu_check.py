@@ -71,7 +71,8 @@ def tiny_stores(root: Path, num_points: int) -> list:
     stores = []
     for name in DOMAINS:
         dom = load_yaml(ROOT / "conf" / "domain" / f"{name}.yaml")
-        dom["source"]["preset"] = "tiny"  # the yaml's ${data.preset}, resolved by hand (no Hydra here)
+        dom["source"]["preset"] = "tiny"  # the yaml's ${data.preset} and ${data.generator}, resolved by hand
+        dom["source"]["generator"] = load_yaml(ROOT / "conf" / "train.yaml")["data"]["generator"]  # (no Hydra here)
         stores.append(prepare_domain(dom, data))
     return stores
 

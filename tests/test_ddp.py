@@ -12,9 +12,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from conftest import TINY
 
 from kdfplus_pl.data.sampler import PairBatchSampler
+
+pytestmark = pytest.mark.slow  # DDP: make test and CI run it, make check skips it
 
 
 def test_kdf_plus_protocol_under_two_process_ddp(tiny_stores, data_root, tmp_path):

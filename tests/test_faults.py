@@ -19,6 +19,8 @@ import pytest
 import torch
 from conftest import TINY
 
+pytestmark = pytest.mark.slow  # fault injection and resume: make test and CI run it, make check skips it
+
 RUN = [
     *TINY,
     "method=kdf_plus",

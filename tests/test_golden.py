@@ -54,7 +54,10 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-@pytest.mark.parametrize("backbone", sorted(BACKBONES))
+# The fast tier (make check) keeps every preset on PointNetVLAD-small; the sparse backbones are slow.
+@pytest.mark.parametrize(
+    "backbone", [b if b == "pointnetvlad_small" else pytest.param(b, marks=pytest.mark.slow) for b in sorted(BACKBONES)]
+)
 @pytest.mark.parametrize("method", METHODS)
 def test_recall_matrices_are_the_recorded_ones(method, backbone, compose_cfg, tiny_stores, tmp_path, one_thread):
     key = f"{method}/{backbone}"

@@ -18,6 +18,8 @@ from optuna.trial import TrialState
 from kdfplus_pl import sweep
 from kdfplus_pl.errors import ConfigError
 
+pytestmark = pytest.mark.slow  # Optuna sweeps: make test and CI run it, make check skips it
+
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
 
