@@ -129,6 +129,7 @@ def test_the_torch_engine_matches_spconv_on_a_whole_forward(name):
         torch.set_num_threads(before)
 
 
+@pytest.mark.slow  # the sparse backbones through the whole protocol (the golden runs cover PointNetVLAD-small fast)
 @pytest.mark.parametrize("backbone", ["minkloc3d", "casspr"])
 def test_kdf_plus_tiny_protocol_on_each_backbone(backbone, compose_cfg, tiny_stores, tmp_path):
     summary = run(
@@ -167,6 +168,7 @@ def _ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
     dist.destroy_process_group()
 
 
+@pytest.mark.slow  # DDP
 def test_minkloc3d_trains_under_ddp(tmp_path):
     import socket
 
@@ -186,6 +188,7 @@ def test_minkloc3d_trains_under_ddp(tmp_path):
 METHOD_PRESETS = ["lwf", "ewc", "incloud", "ccl", "micl", "kdf"]
 
 
+@pytest.mark.slow  # cross-backbone: every preset on MinkLoc3D
 @pytest.mark.parametrize("method", METHOD_PRESETS)
 def test_every_method_trains_on_minkloc3d(method, compose_cfg, tiny_stores, tmp_path):
     # Two domains, so the second trains with the teacher, the memory and every part of the method.

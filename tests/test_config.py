@@ -45,6 +45,7 @@ def test_unknown_synthetic_world_names_the_choices(compose_cfg, tmp_path):
         run(cfg)
 
 
+@pytest.mark.slow  # a console-script subprocess
 def test_console_script_prints_one_clear_message(tmp_path):
     exe = Path(sys.executable).with_name("kdfplus-train")
     env = {**os.environ, "WANDB_MODE": "disabled"}

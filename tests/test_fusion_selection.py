@@ -214,6 +214,7 @@ def _train(data_root, run_dir, fault=None):
     )
 
 
+@pytest.mark.slow  # fault injection and resume
 def test_a_kill_during_the_alpha_search_resumes_to_the_same_alpha_and_numbers(tiny_stores, data_root, tmp_path):
     ref = _train(data_root, tmp_path / "ref")
     assert ref.returncode == 0, ref.stderr[-3000:]

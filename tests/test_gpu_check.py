@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 BLOCK = """
@@ -18,6 +20,7 @@ runpy.run_path(%r, run_name='__main__')
 """
 
 
+@pytest.mark.slow  # a subprocess preparing its own stores
 def test_gpu_check_runs_without_hydra_optuna_or_wandb():
     script = ROOT / "benchmarks" / "gpu_check.py"
     proc = subprocess.run(

@@ -273,6 +273,7 @@ def test_kdf_plus_protocol_end_to_end(compose_cfg, tiny_stores, tmp_path):
     assert any(r.get("loss/rehearsal") for r in rows) and any(r.get("loss/loss_head") for r in rows)
 
 
+@pytest.mark.slow  # resume orchestration
 def test_kdf_plus_resume_after_stop_gives_same_numbers_and_memory(compose_cfg, tiny_stores, tmp_path):
     ref = run(compose_cfg(f"output.root={tmp_path}/a", "method=kdf_plus", *TINY_MEM, "eval.untrained=false"))
     run(

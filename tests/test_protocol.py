@@ -113,6 +113,7 @@ def test_one_logger_with_protocol_level_steps(full_run):
     assert any(r.get("val/recall_at_1/inhouse_like") for r in rows)  # the validation split beside it
 
 
+@pytest.mark.slow  # two whole runs (the golden runs pin the numbers in the fast tier)
 def test_same_seed_same_numbers(full_run, compose_cfg, tmp_path):
     summary, _ = full_run
     again = run(compose_cfg(f"output.root={tmp_path}"))
@@ -135,6 +136,7 @@ def test_eval_split_scores_one_split_only(compose_cfg, tiny_stores, tmp_path, sp
         assert res["recall_at_1"][0][0] is not None and res["val"] is None
 
 
+@pytest.mark.slow  # resume orchestration (the golden runs pin the numbers in the fast tier)
 def test_resume_after_stop_gives_same_numbers(full_run, compose_cfg, tmp_path):
     summary, _ = full_run
     partial = run(compose_cfg(f"output.root={tmp_path}", "protocol.stop_after=2"))

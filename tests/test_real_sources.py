@@ -410,6 +410,7 @@ def test_4step_protocol_is_the_papers(compose_cfg):
     assert cfg.method.memory.num_pairs == 256 and cfg.data.preprocess.num_points == 4096
 
 
+@pytest.mark.slow  # a CLI subprocess building a store
 def test_prepare_cli_one_domain(tmp_path):
     import os
     import subprocess

@@ -183,6 +183,7 @@ def _prepare_in_a_process(args):
     return str(prepare_domain(dom, data).root)
 
 
+@pytest.mark.slow  # two processes racing for one store
 def test_two_processes_preparing_one_store_at_once_both_succeed(compose_cfg, tmp_path):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor

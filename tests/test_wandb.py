@@ -21,6 +21,7 @@ def _record(run_dir: Path, keys: tuple[bytes, ...], timeout: float = 60.0) -> by
         time.sleep(0.5)
 
 
+@pytest.mark.slow  # a whole offline wandb run
 def test_offline_wandb_run_holds_the_recall_table_and_summary(compose_cfg, tiny_stores, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
