@@ -96,6 +96,25 @@ NON_RESULT_KEYS = (
 )
 
 
+# Keys added after runs were named by this hash: left out of it while they hold the value that gives the
+# numbers of the runs named before them, so those runs' folders (and a resumed queue) keep their names.
+LATER_KEYS = {"data.generator": 2}
+LATER_SOURCE_KEYS = {"generator": 2}  # in every domain's source (protocol.domains.<name>.source)
+
+
+def _drop_later_keys(plain: dict) -> None:
+    for dotted, value in LATER_KEYS.items():
+        head, _, key = dotted.rpartition(".")
+        parent = plain.get(head) if head else plain
+        if isinstance(parent, dict) and parent.get(key) == value:
+            del parent[key]
+    for domain in ((plain.get("protocol") or {}).get("domains") or {}).values():
+        source = domain.get("source") if isinstance(domain, dict) else None
+        for key, value in LATER_SOURCE_KEYS.items():
+            if isinstance(source, dict) and source.get(key) == value:
+                del source[key]
+
+
 def _drop(d: dict, dotted: str) -> None:
     head, _, rest = dotted.partition(".")
     if head in d:
@@ -122,6 +141,7 @@ def run_id(cfg: DictConfig) -> str:
     plain = OmegaConf.to_container(cfg, resolve=True)
     for key in NON_RESULT_KEYS:
         _drop(plain, key)
+    _drop_later_keys(plain)
     digest = hashlib.sha256(json.dumps(plain, sort_keys=True, default=str).encode()).hexdigest()[:10]
     name = f"{cfg.method.name}-{cfg.backbone.name}-seed{cfg.seed}-{digest}"
     if is_joint(cfg):

@@ -59,3 +59,20 @@ def test_console_script_prints_one_clear_message(tmp_path):
     assert proc.returncode == 2
     assert "kdfplus: error: loss.margin=-1" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_keys_added_later_keep_the_run_folder_names_of_earlier_runs(compose_cfg):
+    """data.generator (and each domain's source.generator) entered the config after runs were named by its
+    hash: at the value that reproduces those runs they leave the name alone, so a resumed queue finds its
+    folders; another value renames the run."""
+    from omegaconf import OmegaConf
+
+    from kdfplus_pl.protocol import run_id
+
+    cfg = compose_cfg("seed=3")
+    before = OmegaConf.to_container(cfg, resolve=True)  # as a config written before the keys existed
+    del before["data"]["generator"]
+    for domain in before["protocol"]["domains"].values():
+        del domain["source"]["generator"]
+    assert run_id(cfg) == run_id(OmegaConf.create(before))
+    assert run_id(compose_cfg("seed=3", "data.generator=3")) != run_id(cfg)
