@@ -38,7 +38,7 @@ setup: $(BIN)/kdfplus-train  ## create .venv with the package and its test tools
 # on the same settings (docs/benchmark.md calibrates the benchmark on it).
 METHOD ?= kdf_plus
 
-demo: setup  ## run the main job: KDF+ on the 4-step synthetic protocol (about 12 min on 2 cores with the benchmark's generation, plus 3 min of set-up the first time)
+demo: setup  ## run the main job: KDF+ on the 4-step synthetic protocol (about 8 min on 2 cores with the benchmark's generation, plus 1-3 min of set-up the first time)
 	WANDB_MODE=$${WANDB_MODE:-disabled} $(BIN)/kdfplus-train experiment=demo method=$(METHOD)
 
 test: setup lint  ## run the quality gate and the whole test suite (what CI runs)
