@@ -75,7 +75,7 @@ from kdfplus_pl.run_guard import (
     check_writable,
     checkpoint_bytes,
 )
-from kdfplus_pl.utils import atomic_write_text, process_rank
+from kdfplus_pl.utils import atomic_write_text, process_rank, slurm_job
 
 log = logging.getLogger("kdfplus_pl")
 
@@ -123,13 +123,6 @@ def _drop(d: dict, dotted: str) -> None:
                 _drop(d[head], rest)
         else:
             del d[head]
-
-
-def slurm_job() -> str | None:
-    """The SLURM job (or array task) id: unchanged when SLURM requeues the job."""
-    if os.environ.get("SLURM_ARRAY_JOB_ID"):
-        return f"{os.environ['SLURM_ARRAY_JOB_ID']}_{os.environ.get('SLURM_ARRAY_TASK_ID', '0')}"
-    return os.environ.get("SLURM_JOB_ID")
 
 
 def run_id(cfg: DictConfig) -> str:

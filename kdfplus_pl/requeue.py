@@ -34,7 +34,7 @@ from pathlib import Path
 import lightning as L
 
 from kdfplus_pl.checkpoints import is_epochs_last_batch
-from kdfplus_pl.utils import process_rank
+from kdfplus_pl.utils import process_rank, slurm_job
 
 
 def requeue_active() -> bool:
@@ -46,8 +46,7 @@ def requeue_active() -> bool:
 
 def slurm_job_id() -> str | None:
     """The id ``scontrol requeue`` takes: ``<array job>_<task>`` for array tasks, else the job id."""
-    array = os.environ.get("SLURM_ARRAY_JOB_ID")
-    job = f"{array}_{os.environ.get('SLURM_ARRAY_TASK_ID', '0')}" if array else os.environ.get("SLURM_JOB_ID", "")
+    job = slurm_job() or ""
     return job if re.fullmatch(r"[0-9_]+", job) else None
 
 

@@ -49,7 +49,7 @@ import yaml
 
 from kdfplus_pl.errors import ConfigError, KdfError
 from kdfplus_pl.requeue import requeue_on_warning
-from kdfplus_pl.utils import process_rank
+from kdfplus_pl.utils import process_rank, slurm_job
 
 FINISHED = ("COMPLETE", "PRUNED", "FAIL")
 SPEC_KEYS = (
@@ -330,11 +330,8 @@ def load_study(spec: dict[str, Any], storage):
 def worker_id() -> str:
     if os.environ.get("KDFPLUS_WORKER_ID"):
         return os.environ["KDFPLUS_WORKER_ID"]
-    if os.environ.get("SLURM_ARRAY_JOB_ID"):
-        return f"slurm-{os.environ['SLURM_ARRAY_JOB_ID']}_{os.environ.get('SLURM_ARRAY_TASK_ID', '0')}"
-    if os.environ.get("SLURM_JOB_ID"):
-        return f"slurm-{os.environ['SLURM_JOB_ID']}"
-    return f"{socket.gethostname()}-{os.getpid()}"
+    job = slurm_job()
+    return f"slurm-{job}" if job else f"{socket.gethostname()}-{os.getpid()}"
 
 
 class Heartbeat:

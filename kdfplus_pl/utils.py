@@ -18,6 +18,15 @@ def process_rank() -> int:
     return 0
 
 
+def slurm_job() -> str | None:
+    """This process's SLURM job: ``<array job>_<task>`` for an array task, else the job id; None outside
+    SLURM. It is unchanged when SLURM requeues the job (run folders, sweep workers and requeues use it)."""
+    array = os.environ.get("SLURM_ARRAY_JOB_ID")
+    if array:
+        return f"{array}_{os.environ.get('SLURM_ARRAY_TASK_ID', '0')}"
+    return os.environ.get("SLURM_JOB_ID") or None
+
+
 def _umask() -> int:
     """The process's umask (reading it means setting it: put it straight back)."""
     mask = os.umask(0o022)

@@ -285,3 +285,20 @@ def test_sigterm_mid_epoch_with_a_replay_memory_resumes_to_the_same_numbers(
     assert "not resumable" not in second.stdout + second.stderr
     res = json.loads((run_dir / "results.json").read_text())
     assert res["recall_at_1"] == ref["recall_at_1"]
+
+
+def test_one_slurm_job_id_names_run_folders_sweep_workers_and_requeues(monkeypatch):
+    from kdfplus_pl import sweep
+    from kdfplus_pl.requeue import slurm_job_id
+    from kdfplus_pl.utils import slurm_job
+
+    for var in ("SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID", "SLURM_JOB_ID", "KDFPLUS_WORKER_ID"):
+        monkeypatch.delenv(var, raising=False)
+    assert slurm_job() is None and slurm_job_id() is None and not sweep.worker_id().startswith("slurm-")
+    monkeypatch.setenv("SLURM_JOB_ID", "")
+    assert slurm_job() is None
+    monkeypatch.setenv("SLURM_JOB_ID", "77")
+    assert slurm_job() == slurm_job_id() == "77" and sweep.worker_id() == "slurm-77"
+    monkeypatch.setenv("SLURM_ARRAY_JOB_ID", "123")
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "4")
+    assert slurm_job() == slurm_job_id() == "123_4" and sweep.worker_id() == "slurm-123_4"
