@@ -66,13 +66,13 @@ def load_yaml(path: Path) -> dict:
 
 
 def tiny_stores(root: Path, num_points: int) -> list:
-    data = {"root": str(root), "preprocess": {**load_yaml(ROOT / "conf" / "train.yaml")["data"]["preprocess"],
-                                              "num_points": num_points}}  # fmt: skip
+    train = load_yaml(ROOT / "conf" / "train.yaml")["data"]
+    data = {"root": str(root), "preprocess": {**train["preprocess"], "num_points": num_points}}
     stores = []
     for name in DOMAINS:
         dom = load_yaml(ROOT / "conf" / "domain" / f"{name}.yaml")
-        dom["source"]["preset"] = "tiny"  # the yaml's ${data.preset} and ${data.generator}, resolved by hand
-        dom["source"]["generator"] = load_yaml(ROOT / "conf" / "train.yaml")["data"]["generator"]  # (no Hydra here)
+        # The yaml's ${data.preset} and ${data.generator}, resolved by hand (no Hydra here).
+        dom["source"].update(preset="tiny", generator=train["generator"])
         stores.append(prepare_domain(dom, data))
     return stores
 
