@@ -20,7 +20,7 @@ log_every_n_steps: 10
 data:
   root: ${oc.env:KDFPLUS_DATA,data_cache}   # where prepared domain stores live
   preset: default                           # synthetic benchmark size: tiny | default | large
-  generator: 2                              # synthetic benchmark version (docs/benchmark.md); earlier ones stay selectable
+  generator: 3                              # synthetic benchmark version (docs/benchmark.md); earlier ones stay selectable
   augment: true                             # InCloud / MinkLoc3D training augmentations
   num_workers: 0
   preprocess:                               # the one preprocessing path of every source

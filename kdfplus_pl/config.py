@@ -52,6 +52,11 @@ def validate_config(cfg: DictConfig) -> None:
         f"loss.margin={cfg.loss.margin} is negative; the triplet margin must be >= 0 (paper: 0.2).",
     )
     _check(cfg.optim.lr > 0, f"optim.lr={cfg.optim.lr} must be > 0 (paper: 1e-4).")
+    lr_scale = cfg.backbone.get("lr_scale", 1.0)
+    _check(
+        isinstance(lr_scale, (int, float)) and not isinstance(lr_scale, bool) and lr_scale > 0,
+        f"backbone.lr_scale={lr_scale!r} must be a number > 0: the network's step is optim.lr x lr_scale (1.0 keeps optim.lr; conf/backbone/<name>.yaml).",
+    )
     _check(cfg.optim.weight_decay >= 0, f"optim.weight_decay={cfg.optim.weight_decay} must be >= 0 (paper: 1e-3).")
     _check(0 < cfg.optim.lr_gamma <= 1, f"optim.lr_gamma={cfg.optim.lr_gamma} must be in (0, 1] (paper: 0.1).")
     b = cfg.batch

@@ -211,7 +211,7 @@ def build_module(cfg: DictConfig) -> ContinualLPRModule:
     return ContinualLPRModule(
         backbone,
         margin=cfg.loss.margin,
-        lr=cfg.optim.lr,
+        lr=cfg.optim.lr * float(cfg.backbone.get("lr_scale", 1.0)),  # a network's own step (conf/backbone)
         weight_decay=cfg.optim.weight_decay,
         lr_milestones=list(cfg.optim.lr_milestones),
         lr_gamma=cfg.optim.lr_gamma,

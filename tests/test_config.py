@@ -69,10 +69,24 @@ def test_keys_added_later_keep_the_run_folder_names_of_earlier_runs(compose_cfg)
 
     from kdfplus_pl.protocol import run_id
 
-    cfg = compose_cfg("seed=3")
+    cfg = compose_cfg("seed=3", "data.generator=2")
     before = OmegaConf.to_container(cfg, resolve=True)  # as a config written before the keys existed
     del before["data"]["generator"]
     for domain in before["protocol"]["domains"].values():
         del domain["source"]["generator"]
     assert run_id(cfg) == run_id(OmegaConf.create(before))
-    assert run_id(compose_cfg("seed=3", "data.generator=3")) != run_id(cfg)
+    assert run_id(compose_cfg("seed=3")) != run_id(cfg)  # the newest generator: other numbers, another name
+
+
+def test_a_network_trains_at_its_own_step(compose_cfg):
+    """backbone.lr_scale multiplies optim.lr for that network only (minkloc3d_small: 4), and a bad value
+    fails naming the key."""
+    from kdfplus_pl.config import validate_config
+    from kdfplus_pl.protocol import build_module
+
+    pnv = build_module(compose_cfg("backbone=pointnetvlad_small", "optim.lr=1e-3"))
+    mink = build_module(compose_cfg("backbone=minkloc3d_small", "optim.lr=1e-3"))
+    assert pnv.lr == pytest.approx(1e-3) and mink.lr == pytest.approx(4e-3)
+    assert mink.configure_optimizers()["optimizer"].param_groups[0]["lr"] == pytest.approx(4e-3)
+    with pytest.raises(ConfigError, match=r"backbone\.lr_scale=-1"):
+        validate_config(compose_cfg("backbone=minkloc3d_small", "backbone.lr_scale=-1"))

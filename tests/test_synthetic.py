@@ -76,24 +76,55 @@ def test_fingerprint_follows_what_determines_the_output():
     assert src.describe()["generator_version"] == synthetic.GENERATOR_VERSION
 
 
-def test_every_generator_version_stays_selectable(monkeypatch):
-    """v2 is v2's table exactly; a later version changes only what GENERATOR_CHANGES lists; the version
-    is part of the description (so of every store's fingerprint); a domain's own setting still wins."""
-    monkeypatch.setitem(synthetic.GENERATOR_CHANGES, 3, {"reverse_pieces": 4, "scene_change": 1.0})
-    monkeypatch.setattr(synthetic, "GENERATOR_VERSION", 3)
-    v2 = SyntheticSource("campus", "ouster64", seed=5, generator=2)
+def _expected_sizes(preset: str, world: str, generator: int) -> dict:
+    """What GENERATOR_CHANGES says a version's sizes are, written out independently of preset_sizes."""
+    sizes = dict(PRESETS[preset])
+    spacing = None
+    for version, changes in sorted(synthetic.GENERATOR_CHANGES.items()):
+        if version > generator:
+            continue
+        for part in (changes.get("all", {}), changes.get(world, {})):
+            for key, value in part.items():
+                if key == "scan_spacing":
+                    spacing = value
+                else:
+                    sizes[key] = value
+    if spacing:
+        sizes["route_length"] = spacing * sizes["scans_per_traversal"]
+    return sizes
+
+
+@pytest.mark.parametrize("world", sorted(synthetic.LAYOUTS))
+def test_every_generator_version_stays_selectable(world):
+    """v2 is v2's table exactly; the newest version changes what GENERATOR_CHANGES lists for the world and
+    nothing else; the version is part of every store's fingerprint; a domain's own settings still win."""
+    v2 = SyntheticSource(world, "ouster64", seed=5, generator=2)
     assert v2.sizes == PRESETS["default"] and v2.describe()["generator_version"] == 2
-    latest = SyntheticSource("campus", "ouster64", seed=5)
+    latest = SyntheticSource(world, "ouster64", seed=5)
     assert latest.generator == synthetic.GENERATOR_VERSION == max(synthetic.GENERATOR_CHANGES)
-    changed = {k for k in latest.sizes if latest.sizes[k] != v2.sizes[k]}
-    expected = {k for v, ch in synthetic.GENERATOR_CHANGES.items() if v > 2 for k, x in ch.items() if x != v2.sizes[k]}
-    assert changed == expected and changed
+    for preset in PRESETS:
+        for version in synthetic.GENERATOR_CHANGES:
+            got = SyntheticSource(world, "ouster64", preset=preset, generator=version).sizes
+            assert got == _expected_sizes(preset, world, version), (preset, version)
     assert latest.fingerprint() != v2.fingerprint()
-    key = sorted(expected)[0]
-    own = SyntheticSource("campus", "ouster64", seed=5, **{key: v2.sizes[key]})
-    assert own.sizes[key] == v2.sizes[key]
+    # A domain's own route length wins over a version's spacing; its own spacing sets the route.
+    assert SyntheticSource(world, "ouster64", route_length=900.0).sizes["route_length"] == 900.0
+    assert SyntheticSource(world, "ouster64", scan_spacing=5.0).sizes["route_length"] == 5.0 * 250
+    both = SyntheticSource(world, "ouster64", scan_spacing=5.0, scans_per_traversal=100, route_length=900.0)
+    assert both.sizes["route_length"] == 500.0 and "scan_spacing" not in both.sizes
     with pytest.raises(ConfigError, match=r"generator=7 is unknown.*data\.generator"):
-        SyntheticSource("campus", "ouster64", generator=7)
+        SyntheticSource(world, "ouster64", generator=7)
+
+
+def test_version_3_spaces_the_scans_and_splits_the_reversed_share():
+    """Generator v3 as docs/benchmark.md describes it, on the results/demo preset."""
+    for world, spacing in (("urban_blocks", 7.0), ("campus", 7.0), ("riverside", 7.0), ("suburb", 4.0)):
+        src = SyntheticSource(world, "ouster64", generator=3)
+        assert src.sizes["route_length"] / src.sizes["scans_per_traversal"] == spacing, world
+        assert src.sizes["reverse_pieces"] == 4, world
+        traj = src.trajectory(src.world(), 3)  # run 3 drives part of the loop the other way
+        s = np.sort(traj["s"] % src.world().route.length)
+        assert np.median(np.diff(s)) == pytest.approx(spacing, rel=0.15), world
 
 
 # --------------------------------------------------------------------------- clouds and revisits
@@ -156,7 +187,7 @@ def test_reverse_pieces_spread_the_reverse_share_round_the_loop():
         "reverse_every": 4,
         "reverse_fraction": 0.2,
     }
-    one = SyntheticSource("campus", "ouster64", seed=3, **kw)
+    one = SyntheticSource("campus", "ouster64", seed=3, reverse_pieces=1, **kw)
     four = SyntheticSource("campus", "ouster64", seed=3, reverse_pieces=4, **kw)
     world = one.world()
     a, b = one.trajectory(world, 3), four.trajectory(world, 3)

@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 # Bump on any change to what the generator outputs: it is part of every store's fingerprint. Every
 # earlier version stays selectable (``data.generator``, per domain ``source.generator``), so results
 # measured on it stay reproducible.
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 
 # Sizes and difficulty knobs. tiny: tests (fewer rays, built once per test session; 48 scans over 400 m
 # leave each domain about 65 training clouds, four batches of 16, beside its validation split and ring);
@@ -61,6 +61,8 @@ GENERATOR_VERSION = 2
 #   repeat_share    share of the loop rebuilt as copies of one stretch (look-alike places; World.repeat_stretches)
 #   repeat_length   metres of that stretch
 #   repeat_jitter   metres each copied object moves (heights and presence vary with it): alike, not equal
+# and, not a preset entry: scan_spacing, the mean metres between a traversal's scans; where a version or a
+# domain sets it the loop is scan_spacing x scans_per_traversal long (a domain's own route_length wins).
 _KNOBS = {
     "scene_change": 0.5,
     "lateral_offset": 0.5,
@@ -87,18 +89,42 @@ PRESETS: dict[str, dict[str, Any]] = {
     "default": {"traversals": 4, "scans_per_traversal": 250, "route_length": 1000.0, "test_regions": 2, **_KNOBS},
     "large": {"traversals": 6, "scans_per_traversal": 500, "route_length": 2500.0, "test_regions": 4, **_KNOBS},
 }
-# What each version changes on top of the one before it, in every preset (a domain's own settings win);
-# version 2 is PRESETS as they stand. A new version adds its entry here and becomes GENERATOR_VERSION.
-GENERATOR_CHANGES: dict[int, dict[str, Any]] = {2: {}}
+# What each version changes on top of the one before it, in every preset: "all" for every world, a world's
+# name for that world alone (a domain's own settings win over both). Version 2 is PRESETS as they stand.
+# A new version adds its entry here and becomes GENERATOR_VERSION.
+GENERATOR_CHANGES: dict[int, dict[str, dict[str, Any]]] = {
+    2: {},
+    # v3 (docs/benchmark.md, "Generator version 3"): the reversed share in four stretches; the urban,
+    # campus and riverside scans 7 m apart on loops 1.75x as long (v2: 4 m, so a positive was nearly the
+    # same cloud; the Oxford benchmark's training submaps are 10 m apart). Suburb loops keep v2's spacing:
+    # In-house-like is not learnt to 70 with its scans further apart.
+    3: {
+        "all": {"reverse_pieces": 4},
+        "urban_blocks": {"scan_spacing": 7.0},
+        "campus": {"scan_spacing": 7.0},
+        "riverside": {"scan_spacing": 7.0},
+    },
+}
+_DERIVED = ("scan_spacing",)  # knobs a version or a domain may set that resolve into preset entries
 
 
-def preset_sizes(preset: str, generator: int) -> dict[str, Any]:
-    """A preset's sizes and knobs as generator version ``generator`` sets them."""
+def preset_sizes(preset: str, generator: int, world: str) -> dict[str, Any]:
+    """A preset's sizes and knobs as generator version ``generator`` sets them for ``world``."""
     sizes = dict(PRESETS[preset])
     for version in sorted(GENERATOR_CHANGES):
         if version <= generator:
-            sizes.update(GENERATOR_CHANGES[version])
+            sizes.update(GENERATOR_CHANGES[version].get("all", {}))
+            sizes.update(GENERATOR_CHANGES[version].get(world, {}))
     return sizes
+
+
+def resolve_sizes(sizes: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``sizes`` with the derived knobs resolved: scan_spacing sets route_length unless the domain set it."""
+    out = dict(sizes)
+    spacing = out.pop("scan_spacing", None)
+    if spacing and not ("route_length" in overrides and "scan_spacing" not in overrides):
+        out["route_length"] = float(spacing) * int(out["scans_per_traversal"])
+    return out
 
 
 _LANE = 1.75  # metres from the centreline to the middle of a lane (keep right)
@@ -124,11 +150,10 @@ class SyntheticSource:
             value = {"world": world, "sensor": sensor, "preset": preset}[key]
             if value not in table:
                 raise ConfigError(f"synthetic source: {key}={value!r} is unknown. Choose one of {sorted(table)}.")
-        unknown = set(overrides) - set(PRESETS["default"])
+        allowed = set(PRESETS["default"]) | set(_DERIVED)
+        unknown = set(overrides) - allowed
         if unknown:
-            raise ConfigError(
-                f"synthetic source: unknown override(s) {sorted(unknown)}; allowed: {sorted(PRESETS['default'])}."
-            )
+            raise ConfigError(f"synthetic source: unknown override(s) {sorted(unknown)}; allowed: {sorted(allowed)}.")
         generator = GENERATOR_VERSION if generator is None else generator  # None: the newest
         if generator not in GENERATOR_CHANGES:
             raise ConfigError(
@@ -137,11 +162,16 @@ class SyntheticSource:
             )
         self.generator = int(generator)
         self.sensor: SensorSpec = SENSORS[sensor]
-        self.sizes = {**preset_sizes(preset, self.generator), **overrides}
+        self.sizes = resolve_sizes({**preset_sizes(preset, self.generator, world), **overrides}, overrides)
         if self.sizes["traversals"] < 2:
             raise ConfigError("synthetic source: traversals must be >= 2 (evaluation retrieves across traversals).")
         if int(self.sizes["scans_per_traversal"]) < 8:
             raise ConfigError("synthetic source: scans_per_traversal must be >= 8.")
+        if float(self.sizes["route_length"]) <= 0:
+            raise ConfigError(
+                f"synthetic source: route_length={self.sizes['route_length']!r} must be > 0 "
+                "(scan_spacing x scans_per_traversal where scan_spacing is set)."
+            )
         if not 0.0 <= float(self.sizes["reverse_fraction"]) <= 1.0:
             raise ConfigError("synthetic source: reverse_fraction must be within [0, 1].")
         if not (isinstance(self.sizes["reverse_pieces"], int) and self.sizes["reverse_pieces"] >= 1):
