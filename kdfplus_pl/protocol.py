@@ -98,7 +98,7 @@ NON_RESULT_KEYS = (
 
 # Keys added after runs were named by this hash: left out of it while they hold the value that gives the
 # numbers of the runs named before them, so those runs' folders (and a resumed queue) keep their names.
-LATER_KEYS = {"data.generator": 2}
+LATER_KEYS = {"data.generator": 2, "backbone.lr_scale": 1.0}
 LATER_SOURCE_KEYS = {"generator": 2}  # in every domain's source (protocol.domains.<name>.source)
 
 

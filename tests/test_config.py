@@ -62,9 +62,9 @@ def test_console_script_prints_one_clear_message(tmp_path):
 
 
 def test_keys_added_later_keep_the_run_folder_names_of_earlier_runs(compose_cfg):
-    """data.generator (and each domain's source.generator) entered the config after runs were named by its
-    hash: at the value that reproduces those runs they leave the name alone, so a resumed queue finds its
-    folders; another value renames the run."""
+    """data.generator (and each domain's source.generator) and backbone.lr_scale entered the config after
+    runs were named by its hash: at the value that reproduces those runs they leave the name alone, so a
+    resumed queue finds its folders; another value renames the run."""
     from omegaconf import OmegaConf
 
     from kdfplus_pl.protocol import run_id
@@ -72,10 +72,12 @@ def test_keys_added_later_keep_the_run_folder_names_of_earlier_runs(compose_cfg)
     cfg = compose_cfg("seed=3", "data.generator=2")
     before = OmegaConf.to_container(cfg, resolve=True)  # as a config written before the keys existed
     del before["data"]["generator"]
+    del before["backbone"]["lr_scale"]
     for domain in before["protocol"]["domains"].values():
         del domain["source"]["generator"]
     assert run_id(cfg) == run_id(OmegaConf.create(before))
     assert run_id(compose_cfg("seed=3")) != run_id(cfg)  # the newest generator: other numbers, another name
+    assert run_id(compose_cfg("seed=3", "data.generator=2", "backbone.lr_scale=2")) != run_id(cfg)
 
 
 def test_a_network_trains_at_its_own_step(compose_cfg):

@@ -3,6 +3,7 @@
 # layers (8 heads), GeM, 256-d. The authors' sizes with cross-attention on (their USyd config) on
 # Cartesian 0.01 voxels; cross_attention=false self_attention_layers=6 is their Oxford config (docs/backbones.md).
 name: casspr
+lr_scale: 1.0    # the network's step is optim.lr x lr_scale
 model:
   _target_: kdfplus_pl.models.casspr.CASSPR
   voxel_size: 0.01
