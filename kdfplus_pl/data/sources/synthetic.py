@@ -47,8 +47,9 @@ log = logging.getLogger(__name__)
 # measured on it stay reproducible.
 GENERATOR_VERSION = 3
 
-# Sizes and difficulty knobs. tiny: tests (fewer rays, built once per test session; 48 scans over 400 m
-# leave each domain about 65 training clouds, four batches of 16, beside its validation split and ring);
+# Sizes and difficulty knobs. tiny: tests (fewer rays, built once per test session; 48 scans over 400 m,
+# 336 m where v3 spaces them 7 m apart, leave each domain about 65 training clouds, four batches of 16,
+# beside its validation split and ring);
 # default: the demo and the results; large: users with time. Knobs (every preset, overridable per domain):
 #   scene_change    scales every between-traversal change (cars, crowns, removals, new objects)
 #   lateral_offset  sigma (m) of a traversal's offset from its lane (lanes are 3.5 m apart)
