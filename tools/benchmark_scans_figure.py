@@ -1,6 +1,6 @@
 """Picture of one simulated scan per domain, top-down and side views (docs/benchmark.md).
 
-    python -m kdfplus_pl.sim.figure docs/figures/benchmark_scans.png [--preset default] [--scan 40]
+    .venv/bin/python tools/benchmark_scans_figure.py docs/figures/benchmark_scans.png [--preset default] [--scan 40]
 
 Draws the raw returns (before preprocessing, in metres, vehicle frame) of the
 domains of the 4-step protocol, coloured by height, so a reader sees how the
