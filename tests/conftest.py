@@ -72,6 +72,20 @@ def tiny_stores(compose_cfg):
     return [prepare_domain(d, cfg.data) for d in domain_configs(cfg)]
 
 
+# Tests whose arithmetic counts batches use generator v2's tiny stores: its Oxford-like domain keeps
+# 65 training clouds (four batches of 16 an epoch) on its 400 m loop; v3's 336 m loop keeps 60.
+TINY_V2 = "data.generator=2"
+
+
+@pytest.fixture(scope="session")
+def tiny_stores_v2(compose_cfg):
+    from kdfplus_pl.config import domain_configs
+    from kdfplus_pl.data.prepare import prepare_domain
+
+    cfg = compose_cfg(TINY_V2)
+    return [prepare_domain(d, cfg.data) for d in domain_configs(cfg)]
+
+
 _reports = []
 
 

@@ -72,7 +72,7 @@ def test_keys_added_later_keep_the_run_folder_names_of_earlier_runs(compose_cfg)
     cfg = compose_cfg("seed=3", "data.generator=2")
     before = OmegaConf.to_container(cfg, resolve=True)  # as a config written before the keys existed
     del before["data"]["generator"]
-    del before["backbone"]["lr_scale"]
+    before["backbone"].pop("lr_scale")
     for domain in before["protocol"]["domains"].values():
         del domain["source"]["generator"]
     assert run_id(cfg) == run_id(OmegaConf.create(before))

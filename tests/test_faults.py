@@ -17,12 +17,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import TINY
+from conftest import TINY, TINY_V2
 
 pytestmark = pytest.mark.slow  # fault injection and resume: make test and CI run it, make check skips it
 
 RUN = [
     *TINY,
+    TINY_V2,  # the step numbers below count generator v2's tiny batches (conftest.TINY_V2)
     "method=kdf_plus",
     "method.memory.num_pairs=16",
     "trainer.max_epochs=2",

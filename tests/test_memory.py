@@ -119,9 +119,9 @@ def test_selected_pairs_are_positives_and_anchors_distinct():
     assert all(p in set(positives.row(a)) for a, p in zip(anchors, partners))
 
 
-def test_loss_aware_selection_covers_places_and_traversals(tiny_stores):
+def test_loss_aware_selection_covers_places_and_traversals(tiny_stores_v2):
     """Biased towards hard samples, yet spread over the route and every traversal (the floor keeps coverage)."""
-    store = tiny_stores[0]
+    store = tiny_stores_v2[0]  # a 400 m loop: 16 cells of 25 m
     rng = np.random.default_rng(0)
     # A heavy-tailed predicted loss: most samples near zero, as triplet losses are.
     pred = np.where(rng.random(len(store.train_idx)) < 0.2, rng.exponential(2.0, len(store.train_idx)), -3.0)

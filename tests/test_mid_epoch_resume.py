@@ -2,6 +2,7 @@
 
 import lightning as L
 import torch
+from conftest import TINY_V2
 
 from kdfplus_pl.callbacks import BatchExpansion
 from kdfplus_pl.data.datamodule import DomainDataModule
@@ -37,9 +38,9 @@ def _fit(cfg, store, root, ckpt_path=None, max_steps=None):
     return rec.seen, module, root
 
 
-def test_mid_epoch_checkpoint_holds_sampler_position_and_resume_replays(compose_cfg, tiny_stores, tmp_path):
-    cfg = compose_cfg()
-    full, full_module, _ = _fit(cfg, tiny_stores[0], tmp_path / "a")
+def test_mid_epoch_checkpoint_holds_sampler_position_and_resume_replays(compose_cfg, tiny_stores_v2, tmp_path):
+    cfg = compose_cfg(TINY_V2)
+    full, full_module, _ = _fit(cfg, tiny_stores_v2[0], tmp_path / "a")
     assert len(full) == 8
     ckpt_path = tmp_path / "a" / "step=2.ckpt"
     state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
@@ -47,7 +48,7 @@ def test_mid_epoch_checkpoint_holds_sampler_position_and_resume_replays(compose_
     assert loader_state["position"] == 2 and loader_state["epoch"] == 0
     assert [list(b) for b in loader_state["batches"][:2]] == [b for _, b in full[:2]]
 
-    resumed, resumed_module, _ = _fit(cfg, tiny_stores[0], tmp_path / "b", ckpt_path=str(ckpt_path))
+    resumed, resumed_module, _ = _fit(cfg, tiny_stores_v2[0], tmp_path / "b", ckpt_path=str(ckpt_path))
     assert resumed == full[2:]  # the same remaining batches, in order, then the next epoch
     for (k, a), b in zip(full_module.state_dict().items(), resumed_module.state_dict().values()):
         assert torch.equal(a, b), k

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import TINY
+from conftest import TINY, TINY_V2
 
 from kdfplus_pl.protocol import requeue_plugins, resolve_run_dir
 
@@ -131,6 +131,7 @@ def test_one_requeue_owner(monkeypatch):
 
 COMMON = [
     *TINY,
+    TINY_V2,  # the step numbers below count generator v2's tiny batches (conftest.TINY_V2)
     "trainer.limit_train_batches=4",
     "trainer.max_epochs=2",
     "protocol.stop_after=2",
