@@ -9,6 +9,6 @@ defaults:
 name: minkloc3d_small
 model:
   voxel_size: 0.08
-# Its step: optim.lr x 4 (4e-3 at the demo and results presets). At 1e-3 it learns every domain of the
-# benchmark less well, alone (joint training) and one after another: docs/benchmark.md, "Generator version 3".
+# Its step: optim.lr x 4 (4e-3 at the demo and results presets). At 1e-3 it learns the benchmark's domains
+# less well, alone (joint training) and one after another: docs/benchmark.md, "Generator version 3".
 lr_scale: 4.0
