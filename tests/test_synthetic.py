@@ -89,7 +89,7 @@ def _expected_sizes(preset: str, world: str, generator: int) -> dict:
                     spacing = value
                 else:
                     sizes[key] = value
-    if spacing:
+    if spacing is not None:
         sizes["route_length"] = spacing * sizes["scans_per_traversal"]
     return sizes
 
@@ -122,9 +122,13 @@ def test_version_3_spaces_the_scans_and_splits_the_reversed_share():
         src = SyntheticSource(world, "ouster64", generator=3)
         assert src.sizes["route_length"] / src.sizes["scans_per_traversal"] == spacing, world
         assert src.sizes["reverse_pieces"] == 4, world
-        traj = src.trajectory(src.world(), 3)  # run 3 drives part of the loop the other way
-        s = np.sort(traj["s"] % src.world().route.length)
-        assert np.median(np.diff(s)) == pytest.approx(spacing, rel=0.15), world
+        world_ = src.world()
+        traj = src.trajectory(world_, 3)  # run 3 drives part of the loop the other way
+        L = world_.route.length
+        order = np.argsort(traj["s"] % L)
+        assert np.median(np.diff((traj["s"] % L)[order])) == pytest.approx(spacing, rel=0.15), world
+        rev = traj["reversed"][order]
+        assert int((rev & ~np.roll(rev, 1)).sum()) == 4, world  # four reversed stretches round the loop
 
 
 # --------------------------------------------------------------------------- clouds and revisits
@@ -353,6 +357,7 @@ def test_store_written_from_the_arrays_validates(built, which, tmp_path):
         ({"world": "campus", "sensor": "sick", "traversals": 1}, "traversals must be >= 2"),
         ({"world": "campus", "sensor": "sick", "scans_per_traversal": 3}, "scans_per_traversal must be >= 8"),
         ({"world": "campus", "sensor": "sick", "reverse_fraction": 1.5}, "reverse_fraction"),
+        ({"world": "campus", "sensor": "sick", "scan_spacing": 0.0}, "route_length=0.0 must be > 0.*scan_spacing"),
     ],
 )
 def test_config_errors_name_the_value(kwargs, message):

@@ -47,9 +47,9 @@ log = logging.getLogger(__name__)
 # measured on it stay reproducible.
 GENERATOR_VERSION = 3
 
-# Sizes and difficulty knobs. tiny: tests (fewer rays, built once per test session; 48 scans over 400 m,
-# 336 m where v3 spaces them 7 m apart, leave each domain about 65 training clouds, four batches of 16,
-# beside its validation split and ring);
+# Sizes and difficulty knobs. tiny: tests (fewer rays, built once per test session; 48 scans over 400 m
+# leave each domain about 65 training clouds, four batches of 16, beside its validation split and ring;
+# v3's 336 m loops, 7 m apart, leave 60-74);
 # default: the demo and the results; large: users with time. Knobs (every preset, overridable per domain):
 #   scene_change    scales every between-traversal change (cars, crowns, removals, new objects)
 #   lateral_offset  sigma (m) of a traversal's offset from its lane (lanes are 3.5 m apart)
@@ -123,7 +123,7 @@ def resolve_sizes(sizes: dict[str, Any], overrides: dict[str, Any]) -> dict[str,
     """``sizes`` with the derived knobs resolved: scan_spacing sets route_length unless the domain set it."""
     out = dict(sizes)
     spacing = out.pop("scan_spacing", None)
-    if spacing and not ("route_length" in overrides and "scan_spacing" not in overrides):
+    if spacing is not None and not ("route_length" in overrides and "scan_spacing" not in overrides):
         out["route_length"] = float(spacing) * int(out["scans_per_traversal"])
     return out
 
@@ -171,7 +171,8 @@ class SyntheticSource:
         if float(self.sizes["route_length"]) <= 0:
             raise ConfigError(
                 f"synthetic source: route_length={self.sizes['route_length']!r} must be > 0 "
-                "(scan_spacing x scans_per_traversal where scan_spacing is set)."
+                "(it is scan_spacing x scans_per_traversal where scan_spacing is set): set a positive "
+                "route_length or scan_spacing."
             )
         if not 0.0 <= float(self.sizes["reverse_fraction"]) <= 1.0:
             raise ConfigError("synthetic source: reverse_fraction must be within [0, 1].")
