@@ -16,6 +16,9 @@ seed: 0
 # source.root defaults to it. Not needed for the embedded synthetic benchmark.
 data_root: ${oc.env:KDFPLUS_DATA_ROOT,null}
 log_every_n_steps: 10
+# Each loss term's gradient norm over the backbone, at every logged step (grad_norm/<term> in the logs):
+# how L_PR, L_KD and L_Rehearsal share the step. One more backward pass a term at those steps; numbers unchanged.
+log_grad_norms: false
 
 data:
   root: ${oc.env:KDFPLUS_DATA,data_cache}   # where prepared domain stores live

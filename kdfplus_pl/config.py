@@ -98,6 +98,11 @@ def validate_config(cfg: DictConfig) -> None:
         f"log_every_n_steps={every!r} must be an integer >= 1 (the "
         "training steps between two logged rows; 10 by default).",
     )
+    grad_norms = cfg.get("log_grad_norms", False)
+    _check(
+        isinstance(grad_norms, bool),
+        f"log_grad_norms={grad_norms!r} must be true or false (true: log each loss term's gradient norm).",
+    )
     points = cfg.data.preprocess.num_points
     _check(
         isinstance(points, int) and points >= 16,

@@ -70,6 +70,7 @@ class ContinualLPRModule(L.LightningModule):
         method: Method | None = None,
         log_every_n_steps: int = 10,
         max_nonfinite_steps: int = 10,
+        log_grad_norms: bool = False,
     ):
         super().__init__()
         self.backbone = backbone
@@ -95,6 +96,7 @@ class ContinualLPRModule(L.LightningModule):
         self.head_detach_input = bool(head.get("detach_input", False)) if head else False
         self.teacher: nn.Module | None = None
         self.log_every_n_steps = int(log_every_n_steps)
+        self.log_grad_norms = bool(log_grad_norms)
         self.max_nonfinite_steps = int(max_nonfinite_steps)
         self.nonfinite_steps = self.nonfinite_streak = 0
         self.nonfinite_terms: set[str] = set()
@@ -219,8 +221,24 @@ class ContinualLPRModule(L.LightningModule):
         self.log("loss", total.detach(), prog_bar=True, logger=False, batch_size=len(clouds))
         self.log("active", pr.nonzero_fraction, prog_bar=True, logger=False, batch_size=len(clouds))
         if self.protocol_loggers and self.global_step % self.log_every_n_steps == 0 and not self.trainer.fast_dev_run:
+            if self.log_grad_norms:
+                stats.update(self.term_grad_norms(summed))
             self.log_protocol({k: float(v) for k, v in stats.items()} | {"lr": self.optimizers().param_groups[0]["lr"]})
         return {"loss": total, "num_triplets": pr.num_triplets, "num_nonzero": pr.num_nonzero}
+
+    def term_grad_norms(self, terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """‖∂term/∂θ‖ over the backbone's trainable parameters, for each term as its part returns it (λ, ω
+        included; not MICL's uncertainty weighting): how the terms share the step (``log_grad_norms``). One
+        more backward pass a term, through the retained graph; parameters, buffers and random state stay."""
+        params = [p for p in self.backbone.parameters() if p.requires_grad]
+        norms = {}
+        for name, term in terms.items():
+            if not term.requires_grad:
+                continue
+            grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+            squares = [g.float().pow(2).sum() for g in grads if g is not None]
+            norms[f"grad_norm/{name}"] = torch.stack(squares).sum().sqrt() if squares else torch.zeros(())
+        return norms
 
     @torch.no_grad()
     def _teacher_embeddings(self, clouds, cur_idx, mem_idx) -> dict[str, torch.Tensor]:

@@ -91,6 +91,7 @@ NON_RESULT_KEYS = (
     "trainer.enable_progress_bar",
     "eval.batch_size",
     "log_every_n_steps",
+    "log_grad_norms",
     "checkpoint",
     "loss.max_nonfinite_steps",
 )
@@ -219,6 +220,7 @@ def build_module(cfg: DictConfig) -> ContinualLPRModule:
         seed=cfg.seed,
         method=method,
         log_every_n_steps=cfg.log_every_n_steps,
+        log_grad_norms=bool(cfg.get("log_grad_norms", False)),
         max_nonfinite_steps=cfg.loss.get("max_nonfinite_steps", 10),
     )
 
