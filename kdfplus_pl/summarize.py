@@ -4,18 +4,31 @@
     kdfplus-report --collect docs/results outputs/results/*/results.json   # also keep trimmed copies
     kdfplus-report docs/results/*.json --csv table.csv --figures docs/figures   # CSV + Fig. 1 / Fig. 3 PNGs
     kdfplus-report --collect docs/results/omega --tag _w0.01 RUN/results.json  # a variant of one preset
+    kdfplus-report docs/results/v3/table2/*.json --paired finetune --split val   # paired by seed
+    kdfplus-report --render docs/results.md          # regenerate every table block of a markdown file
 
 Tables: the per-run detail (one row per method and backbone) and the paper's Table II layout (methods ×
-backbones, mR@1 ↑ and F ↓, and an overall mean over backbones; best in bold).
+backbones, mR@1 ↑ and F ↓, and an overall mean over backbones; best in bold); with ``--paired``, each
+method minus the baseline seed by seed (the mean and spread of the differences).
+
+``--render FILE`` fills every block of FILE written as
+``<!-- kdfplus-report ARGS -->`` … ``<!-- /kdfplus-report -->`` with what ``kdfplus-report ARGS`` prints
+(file patterns are expanded from the current folder), so tables in documents are generated, never typed;
+``--check`` fails instead of writing when a block is out of date.
 
 The trimmed copies (no resolved config, just what the tables need and the overrides that made the run)
-are what docs/results/ accumulates across sessions.
+are what docs/results/ accumulates.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import glob
+import io
 import json
+import re
+import shlex
 import statistics
 import sys
 from pathlib import Path
@@ -205,6 +218,32 @@ def paper_table(results: list[dict[str, Any]]) -> tuple[str, list[list[str]]]:
     return "\n".join(md), [header, *[[c.replace("**", "") for c in r] for r in rows]]
 
 
+def paired_table(results: list[dict[str, Any]], baseline: str) -> str:
+    """Each method minus ``baseline`` on the same backbone and seed, then the mean ± std of those
+    differences over the seeds both have: a difference larger than its spread separates beyond the seeds."""
+    groups = _groups(results)
+    if not any(m == baseline for m, _ in groups):
+        raise SystemExit(f"kdfplus-report: error: --paired {baseline}: no run of {baseline} among the files")
+    lines = [
+        f"| method | backbone | seeds paired | Δ mR@1 vs {baseline} | Δ F vs {baseline} |",
+        "|---|---|---|---|---|",
+    ]
+    for (method, backbone), rs in sorted(groups.items()):
+        base = {r["seed"]: r for r in groups.get((baseline, backbone), [])}
+        if method == baseline or not base:
+            continue
+        pairs = [(r, base[r["seed"]]) for r in rs if r["seed"] in base]
+        deltas = {
+            k: [a[k] - b[k] for a, b in pairs if a[k] is not None and b[k] is not None]
+            for k in ("mean_recall_at_1", "forgetting")
+        }
+        lines.append(
+            f"| {method} | {backbone} | {len(pairs)} | {_fmt(deltas['mean_recall_at_1'])} | "
+            f"{_fmt(deltas['forgetting'])} |"
+        )
+    return "\n".join(lines)
+
+
 def mean_matrix(rs: list[dict[str, Any]]) -> list[list[float | None]]:
     T = len(rs[0]["domains"])
     return [[_mean([r["recall_at_1"][l][t] for r in rs]) for t in range(T)] for l in range(T)]
@@ -233,9 +272,11 @@ def figures(results: list[dict[str, Any]], out: Path) -> list[Path]:
     return paths
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("files", nargs="+", help="results.json files")
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="kdfplus-report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("files", nargs="*", help="results.json files")
     ap.add_argument("--collect", help="folder to keep trimmed copies in (named method-backbone-seedN.json)")
     ap.add_argument(
         "--tag",
@@ -255,9 +296,21 @@ def main(argv: list[str] | None = None) -> None:
         default="test",
         help="tabulate the test sets' figures (default) or the validation split's",
     )
-    args = ap.parse_args(argv)
+    ap.add_argument("--paired", metavar="BASELINE", help="also tabulate each method minus BASELINE, seed by seed")
+    ap.add_argument(
+        "--tables",
+        default="detail,paper",
+        help="which tables to print, comma-separated: detail, paper, paired (default: detail,paper; "
+        "--paired adds paired)",
+    )
+    ap.add_argument("--render", metavar="FILE", help="regenerate every kdfplus-report block of a markdown file")
+    ap.add_argument("--check", action="store_true", help="with --render: fail if a block is out of date, write nothing")
+    return ap
+
+
+def _load(ap: argparse.ArgumentParser, files: list[str], tag: str | None) -> list[dict[str, Any]]:
     results = []
-    for f in args.files:
+    for f in files:
         try:
             r = json.loads(Path(f).read_text())
         except FileNotFoundError:
@@ -278,31 +331,100 @@ def main(argv: list[str] | None = None) -> None:
                 f"{f} lacks {', '.join(missing)}: it is not a whole kdfplus-train results.json. "
                 "Rerun that run's command to rewrite it."
             )
+        if tag:
+            r["method"] = f"{r['method']}{tag}"
         results.append(r)
-        if args.tag:
-            results[-1]["method"] = f"{results[-1]['method']}{args.tag}"
-    results = one_run_per_seed(results, args.files, args.keep_newest)
+    return results
+
+
+def report(args: argparse.Namespace, ap: argparse.ArgumentParser) -> tuple[str, list[str]]:
+    """What kdfplus-report prints for ``args``, and its warnings."""
+    results = one_run_per_seed(_load(ap, args.files, args.tag), args.files, args.keep_newest)
     if args.collect:
         out = Path(args.collect)
         out.mkdir(parents=True, exist_ok=True)
         for r in results:
             (out / f"{r['method']}-{r['backbone']}-seed{r['seed']}.json").write_text(json.dumps(r, indent=1) + "\n")
     results = [on_split(r, args.split, f"{r['method']} / {r['backbone']} seed {r['seed']}") for r in results]
-    for warning in mixed_provenance(results):
-        print(f"kdfplus-report: warning: {warning}", file=sys.stderr)
-    if args.split == "val":
-        print("Validation split (held-out places of each training region)\n")
-    print(table(results))
+    tables = [t.strip() for t in args.tables.split(",") if t.strip()]
+    if args.paired and "paired" not in tables:
+        tables.append("paired")
+    unknown = sorted(set(tables) - {"detail", "paper", "paired"})
+    if unknown:
+        ap.error(f"--tables {args.tables}: unknown {', '.join(unknown)} (use detail, paper and/or paired)")
+    if "paired" in tables and not args.paired:
+        ap.error("--tables paired needs --paired BASELINE (the method every other is compared with)")
+    text = ["Validation split (held-out places of each training region)"] if args.split == "val" else []
     md, rows = paper_table(results)
-    print("\n" + md)
+    make = {"detail": lambda: table(results), "paper": lambda: md, "paired": lambda: paired_table(results, args.paired)}
+    text += [make[name]() for name in tables]
     if args.csv:
         import csv
 
         with open(args.csv, "w", newline="") as f:
             csv.writer(f).writerows(rows)
     if args.figures:
-        for p in figures(results, Path(args.figures)):
-            print(f"figure: {p}")
+        text += [f"figure: {p}" for p in figures(results, Path(args.figures))]
+    return "\n\n".join(text), mixed_provenance(results)
+
+
+BLOCK = re.compile(r"(<!-- kdfplus-report (?P<args>.*?) -->\n)(?P<body>.*?)(<!-- /kdfplus-report -->)", re.S)
+
+
+def render(path: str, check: bool) -> int:
+    """Regenerate every kdfplus-report block of the markdown file ``path``; with ``check``, only say
+    which are out of date (exit status 1)."""
+    ap = _parser()
+    text = Path(path).read_text()
+    stale = []
+
+    def fill(m: re.Match) -> str:
+        words = shlex.split(m.group("args"))
+        expanded = []
+        for w in words:
+            hits = sorted(glob.glob(w)) if any(c in w for c in "*?[") else [w]
+            if not hits:
+                ap.error(f"{path}: the block `kdfplus-report {m.group('args')}` matches no file for {w}")
+            expanded += hits
+        args = ap.parse_args(expanded)
+        if args.render or args.collect or args.csv or args.figures:
+            ap.error(
+                f"{path}: a block may only print tables (no --render, --collect, --csv, --figures): {m.group('args')}"
+            )
+        with contextlib.redirect_stdout(io.StringIO()):
+            body, warnings = report(args, ap)
+        body += "".join(f"\n\n> kdfplus-report: warning: {w}" for w in warnings)
+        new = f"{m.group(1)}{body}\n{m.group(4)}"
+        if new != m.group(0):
+            stale.append(m.group("args"))
+        return new
+
+    new_text = BLOCK.sub(fill, text)
+    if check:
+        for a in stale:
+            print(f"kdfplus-report: {path}: out of date: kdfplus-report {a}", file=sys.stderr)
+        return 1 if stale else 0
+    if stale:
+        Path(path).write_text(new_text)
+    print(f"kdfplus-report: {path}: {len(stale)} block(s) regenerated")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = _parser()
+    args = ap.parse_args(argv)
+    if args.render:
+        if args.files:
+            ap.error("--render FILE takes no results files: each block names its own")
+        raise SystemExit(render(args.render, args.check))
+    if args.check:
+        ap.error("--check goes with --render FILE")
+    if not args.files:
+        ap.error("the following arguments are required: files")
+    text, warnings = report(args, ap)
+    for warning in warnings:
+        print(f"kdfplus-report: warning: {warning}", file=sys.stderr)
+    print(text)
 
 
 if __name__ == "__main__":

@@ -180,3 +180,65 @@ def test_a_paired_comparison_that_mixes_machines_or_commits_is_warned_about(tmp_
     err = capsys.readouterr().err
     assert "pnv seed 1 mixes machines or commits" in err and "Intel Xeon" in err and "bbbbbbbbbbbb" in err
     assert "seed 0" not in err  # one machine and one commit: nothing to say
+
+
+def _write(tmp_path, name, result):
+    path = tmp_path / name
+    path.write_text(json.dumps(result))
+    return str(path)
+
+
+def test_paired_differences_seed_by_seed(tmp_path, capsys):
+    files = [
+        _write(tmp_path, "f0.json", _result("finetune", 0, 40.0, 9.0)),
+        _write(tmp_path, "f1.json", _result("finetune", 1, 44.0, 7.0)),
+        _write(tmp_path, "k0.json", _result("kdf_plus", 0, 43.0, 4.0)),
+        _write(tmp_path, "k1.json", _result("kdf_plus", 1, 45.0, 6.0)),
+        _write(tmp_path, "k2.json", _result("kdf_plus", 2, 99.0, 0.0)),  # no fine-tuning seed 2: not paired
+    ]
+    main([*files, "--paired", "finetune", "--tables", "paired"])
+    out = capsys.readouterr().out
+    # Seed by seed: +3 and +1 (mean 2, std 1.41); F −5 and −1 (mean −3, std 2.83). Unpaired seed 2 left out.
+    assert "| kdf_plus | pnv | 2 | 2.00 ± 1.41 | -3.00 ± 2.83 |" in out
+    assert "| finetune | pnv |" not in out and "| method | backbone | seeds |" not in out  # only the paired table
+    with pytest.raises(SystemExit):
+        main([*files, "--paired", "lwf"])  # a baseline with no run
+
+
+def test_render_fills_blocks_and_check_says_when_one_is_stale(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs").mkdir()
+    for seed in (0, 1):
+        _write(tmp_path / "runs", f"ft{seed}.json", _result("finetune", seed, 40.0 + seed, 5.0))
+    doc = tmp_path / "doc.md"
+    doc.write_text(
+        "# Results\n\nText before.\n\n<!-- kdfplus-report runs/*.json --tables paper -->\n"
+        "typed by hand\n<!-- /kdfplus-report -->\n\nText after.\n"
+    )
+    with pytest.raises(SystemExit) as stale:
+        main(["--render", str(doc), "--check"])
+    assert stale.value.code == 1 and "typed by hand" in doc.read_text()  # --check writes nothing
+    with pytest.raises(SystemExit) as done:
+        main(["--render", str(doc)])
+    assert done.value.code == 0
+    text = doc.read_text()
+    assert "typed by hand" not in text and "| finetune | **40.50 ± 0.71** | **5.00 ± 0.00** |" in text
+    assert text.startswith("# Results\n\nText before.\n") and text.endswith("<!-- /kdfplus-report -->\n\nText after.\n")
+    with pytest.raises(SystemExit) as fresh:
+        main(["--render", str(doc), "--check"])
+    assert fresh.value.code == 0  # rendering twice changes nothing
+    # A new run makes the block stale again.
+    _write(tmp_path / "runs", "ft2.json", _result("finetune", 2, 60.0, 5.0))
+    with pytest.raises(SystemExit) as again:
+        main(["--render", str(doc), "--check"])
+    assert again.value.code == 1 and "out of date" in capsys.readouterr().err
+
+
+def test_render_refuses_a_pattern_that_matches_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    doc = tmp_path / "doc.md"
+    doc.write_text("<!-- kdfplus-report nowhere/*.json -->\n<!-- /kdfplus-report -->\n")
+    with pytest.raises(SystemExit):
+        main(["--render", str(doc)])
+    err = capsys.readouterr().err
+    assert "doc.md" in err and "matches no file for nowhere/*.json" in err
