@@ -9,7 +9,8 @@
 
 Tables: the per-run detail (one row per method and backbone) and the paper's Table II layout (methods ×
 backbones, mR@1 ↑ and F ↓, and an overall mean over backbones; best in bold); with ``--paired``, each
-method minus the baseline seed by seed (the mean and spread of the differences).
+method minus the baseline seed by seed (the mean and spread of the differences); ``--tables fusion``:
+the fusion weight each run fused with after each step.
 
 ``--render FILE`` fills every block of FILE written as
 ``<!-- kdfplus-report ARGS -->`` … ``<!-- /kdfplus-report -->`` with what ``kdfplus-report ARGS`` prints
@@ -244,6 +245,33 @@ def paired_table(results: list[dict[str, Any]], baseline: str) -> str:
     return "\n".join(lines)
 
 
+def fusion_table(results: list[dict[str, Any]]) -> str:
+    """The fusion weight α each run fused with after each step (``parts.fusion.alpha``), seed by seed:
+    for ``fusion.alpha: auto`` the weight its search chose on the memory and the validation split."""
+    groups = {k: rs for k, rs in _groups(results).items() if any((r.get("parts") or {}).get("fusion") for r in rs)}
+    if not groups:
+        return "No run among the files fuses (no parts.fusion in their results)."
+    steps = sorted(
+        {
+            int(t)
+            for rs in groups.values()
+            for r in rs
+            for t in ((r.get("parts") or {}).get("fusion") or {}).get("alpha", {})
+        }
+    )
+    lines = [
+        "| method | backbone | mode | " + " | ".join(f"α after step {t}" for t in steps) + " |",
+        "|---|---|---|" + "---|" * len(steps),
+    ]
+    for (method, backbone), rs in sorted(groups.items()):
+        rs = sorted(rs, key=lambda r: r["seed"])
+        fus = [(r.get("parts") or {}).get("fusion") or {} for r in rs]
+        modes = sorted({f.get("mode", "?") for f in fus})
+        cells = [" / ".join(f"{f.get('alpha', {}).get(str(t), float('nan')):g}" for f in fus) for t in steps]
+        lines.append(f"| {method} | {backbone} | {', '.join(modes)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n\n(one value a seed, in the order of the seeds)"
+
+
 def mean_matrix(rs: list[dict[str, Any]]) -> list[list[float | None]]:
     T = len(rs[0]["domains"])
     return [[_mean([r["recall_at_1"][l][t] for r in rs]) for t in range(T)] for l in range(T)]
@@ -300,8 +328,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--tables",
         default="detail,paper",
-        help="which tables to print, comma-separated: detail, paper, paired (default: detail,paper; "
-        "--paired adds paired)",
+        help="which tables to print, comma-separated: detail, paper, paired, fusion (the α each run fused "
+        "with after each step) (default: detail,paper; --paired adds paired)",
     )
     ap.add_argument("--render", metavar="FILE", help="regenerate every kdfplus-report block of a markdown file")
     ap.add_argument("--check", action="store_true", help="with --render: fail if a block is out of date, write nothing")
@@ -349,14 +377,19 @@ def report(args: argparse.Namespace, ap: argparse.ArgumentParser) -> tuple[str, 
     tables = [t.strip() for t in args.tables.split(",") if t.strip()]
     if args.paired and "paired" not in tables:
         tables.append("paired")
-    unknown = sorted(set(tables) - {"detail", "paper", "paired"})
+    unknown = sorted(set(tables) - {"detail", "paper", "paired", "fusion"})
     if unknown:
-        ap.error(f"--tables {args.tables}: unknown {', '.join(unknown)} (use detail, paper and/or paired)")
+        ap.error(f"--tables {args.tables}: unknown {', '.join(unknown)} (use detail, paper, paired and/or fusion)")
     if "paired" in tables and not args.paired:
         ap.error("--tables paired needs --paired BASELINE (the method every other is compared with)")
     text = ["Validation split (held-out places of each training region)"] if args.split == "val" else []
     md, rows = paper_table(results)
-    make = {"detail": lambda: table(results), "paper": lambda: md, "paired": lambda: paired_table(results, args.paired)}
+    make = {
+        "detail": lambda: table(results),
+        "paper": lambda: md,
+        "paired": lambda: paired_table(results, args.paired),
+        "fusion": lambda: fusion_table(results),
+    }
     text += [make[name]() for name in tables]
     if args.csv:
         import csv

@@ -242,3 +242,17 @@ def test_render_refuses_a_pattern_that_matches_nothing(tmp_path, monkeypatch, ca
         main(["--render", str(doc)])
     err = capsys.readouterr().err
     assert "doc.md" in err and "matches no file for nowhere/*.json" in err
+
+
+def test_fusion_table_lists_each_seeds_weight_per_step(tmp_path, capsys):
+    files = []
+    for seed, alphas in ((0, {"2": 0.25}), (1, {"2": 0.0})):
+        r = _result("kdf_plus_auto_fusion", seed, 50.0, 1.0)
+        r["parts"] = {"fusion": {"alpha": alphas, "mode": "auto"}}
+        files.append(_write(tmp_path, f"a{seed}.json", r))
+    files.append(_write(tmp_path, "ft.json", _result("finetune", 0, 40.0, 9.0)))  # no fusion: no row
+    main([*files, "--tables", "fusion"])
+    out = capsys.readouterr().out
+    assert "| kdf_plus_auto_fusion | pnv | auto | 0.25 / 0 |" in out and "| finetune |" not in out
+    main([files[-1], "--tables", "fusion"])
+    assert "No run among the files fuses" in capsys.readouterr().out
