@@ -5,3 +5,12 @@ repos:
     hooks:
       - id: ruff
       - id: ruff-format
+  # mypy needs the package's dependencies (torch, lightning): it runs from the project's .venv (make setup).
+  - repo: local
+    hooks:
+      - id: mypy
+        name: mypy
+        entry: .venv/bin/mypy
+        language: system
+        types: [python]
+        pass_filenames: false

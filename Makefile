@@ -44,9 +44,10 @@ demo: setup  ## run the main job: KDF+ on the 4-step synthetic protocol (about 8
 test: setup lint  ## run the quality gate and the whole test suite (what CI runs)
 	WANDB_MODE=disabled $(BIN)/pytest -n auto --maxprocesses=4 --durations=15
 
-lint: setup  ## ruff: lint and formatting (configured in pyproject.toml)
+lint: setup  ## ruff (lint and formatting) and mypy (types of the methods, memory and metrics), configured in pyproject.toml
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 
 check: setup lint  ## the edit-test loop: lint, then the fast tier (every test not marked slow)
 	WANDB_MODE=disabled $(BIN)/pytest -n auto --maxprocesses=4 -m "not slow" --durations=10

@@ -533,6 +533,9 @@ class EmbeddingCollector(Metric):
     keeping the first, so row i lines up with the i-th evaluated sample.
     """
 
+    embeddings: list[torch.Tensor]  # states made by add_state (torchmetrics sets them as attributes)
+    indices: list[torch.Tensor]
+
     full_state_update = False
     is_differentiable = False
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 
 class MemoryBuffer:
@@ -39,7 +40,7 @@ class MemoryBuffer:
         slots = np.sort(np.asarray(slots, np.int64))
         self.domain, self.anchor, self.positive = self.domain[slots], self.anchor[slots], self.positive[slots]
 
-    def add(self, domain: int, anchors: np.ndarray, positives: np.ndarray) -> None:
+    def add(self, domain: int, anchors: ArrayLike, positives: ArrayLike) -> None:
         anchors = np.asarray(anchors, np.int64)
         self.domain = np.concatenate([self.domain, np.full(len(anchors), domain, np.int64)])
         self.anchor = np.concatenate([self.anchor, anchors])

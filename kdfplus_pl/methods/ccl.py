@@ -21,6 +21,7 @@ runs in train mode).
 from __future__ import annotations
 
 import copy
+from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -48,7 +49,10 @@ class Projector(nn.Module):
         return F.normalize(self.net(x), dim=1)
 
 
-def frozen_copy(module: nn.Module) -> nn.Module:
+M = TypeVar("M", bound=nn.Module)
+
+
+def frozen_copy(module: M) -> M:
     """A frozen eval-mode snapshot (the teacher's projector). Its BatchNorm momentum is 0, so running it in
     train mode (``teacher_bn=batch``) normalises by the batch without ever moving the saved statistics."""
     snap = copy.deepcopy(module)
@@ -98,6 +102,7 @@ class ProjectorPart(MethodPart):
 
     def teacher_project(self, emb: torch.Tensor) -> torch.Tensor:
         # The module's train() does not reach the snapshot: its mode is set here, every call.
+        assert self.teacher_projector is not None, "on_domain_start snapshots it at every domain after the first"
         tp = self.teacher_projector.to(emb.device).train(self.teacher_bn == "batch" and len(emb) >= 2)
         with torch.no_grad():
             return tp(emb)
@@ -143,6 +148,7 @@ class DistributionDistillation(RelaxedWeight, ProjectorPart):
     def on_domain_start(self, module, domain_id: int) -> None:
         super().on_domain_start(module, domain_id)
         if self.contrastive is not None:
+            assert self.projector is not None, "build_modules makes the projector before any domain starts"
             self.contrastive.on_domain_start(module, self.projector)
 
     def state_dict(self) -> dict:

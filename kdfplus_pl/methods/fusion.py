@@ -43,6 +43,7 @@ class KnowledgeFusion(MethodPart):
 
     def __init__(self, alpha: float | str = 0.5, grid: Sequence[float] = DEFAULT_GRID):
         self.auto = alpha == "auto"
+        self.chooses_at_boundary = self.auto
         if not self.auto and (isinstance(alpha, str) or not 0 <= alpha <= 1):
             raise ConfigError(
                 f"method.fusion.alpha={alpha!r} must be within [0, 1], or 'auto' (chosen at each "
@@ -57,10 +58,6 @@ class KnowledgeFusion(MethodPart):
         self.grid = sorted(grid)
         self.chosen: dict[int, float] = {}  # boundary (domain id) -> the α fused with
         self.scores: dict[int, dict[str, Any]] = {}  # boundary -> {"alpha": [...], "score": [...], "per_domain": [...]}
-
-    @property
-    def chooses_at_boundary(self) -> bool:
-        return self.auto
 
     def choose(self, module, selection, domain_id: int, batch_size: int) -> dict[str, Any]:
         """Score every α of the grid on ``selection`` and keep the best (see the module docstring)."""
@@ -95,7 +92,9 @@ class KnowledgeFusion(MethodPart):
         return out
 
     def alpha_for(self, domain_id: int) -> float:
-        return self.chosen.get(domain_id, 0.0) if self.auto else float(self.alpha)
+        if self.alpha is None:  # auto: the weight its search chose (0, the student, if none was scorable)
+            return self.chosen.get(domain_id, 0.0)
+        return self.alpha
 
     def on_domain_end(self, module, trainer, domain_id: int) -> None:
         if module.teacher is not None:

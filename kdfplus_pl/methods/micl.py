@@ -13,6 +13,8 @@ L = Σ_i [L_i / (2σ_i²) + log σ_i] over (L_tri, L_cp, L_seen, L_new), σ ∈ 
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 
@@ -45,7 +47,7 @@ def info_nce_mean_pos(
 
 def uncertainty_weighting(losses: list[torch.Tensor], sigma: torch.Tensor) -> torch.Tensor:
     """Kendall et al.: Σ_i L_i / (2σ_i²) + log σ_i."""
-    return sum(l / (2 * sigma[i] ** 2) + torch.log(sigma[i]) for i, l in enumerate(losses))
+    return cast(torch.Tensor, sum(l / (2 * sigma[i] ** 2) + torch.log(sigma[i]) for i, l in enumerate(losses)))
 
 
 class Sigma(nn.Module):
@@ -112,5 +114,5 @@ class MICL(ProjectorPart):
         rest = [v for k, v in terms.items() if k not in names]
         # A missing term (no memory, no teacher yet) contributes neither L_i nor log σ_i.
         idx = [i for i, group in enumerate(WEIGHTED) if any(n in terms for n in group)]
-        losses = [sum(terms[n] for n in WEIGHTED[i] if n in terms) for i in idx]
+        losses = [cast(torch.Tensor, sum(terms[n] for n in WEIGHTED[i] if n in terms)) for i in idx]
         return uncertainty_weighting(losses, sigma[idx]) + sum(rest)

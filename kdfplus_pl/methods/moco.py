@@ -117,6 +117,7 @@ class ContrastiveBank:
         from kdfplus_pl.data.datamodule import _identity
 
         dm = module.trainer.datamodule
+        assert self.key_encoder is not None, "on_domain_start makes the key encoder"
         enc = self.key_encoder.to(module.device).eval()
         mixed = dm.replay == "mix"
         datasets = [dm.train_set] + ([dm.memory] if dm.memory is not None and not mixed else [])
@@ -134,6 +135,7 @@ class ContrastiveBank:
 
     def slots(self, batch: dict[str, torch.Tensor], rows: torch.Tensor) -> torch.Tensor:
         """Bank slot of each row: a current cloud's own index, a memory cloud's num_current + its slot."""
+        assert self.bank is not None, "fill() runs at the domain's first step"
         idx = batch["index"][rows].to(self.bank.device)
         return torch.where(batch["is_memory"][rows].to(self.bank.device), self.num_current + idx, idx)
 
@@ -146,6 +148,8 @@ class ContrastiveBank:
             self.fill(module)
         # After a resume the bank and the encoder come from a checkpoint (on the CPU); the mode is MoCo's.
         dev = module.device
+        assert self.bank is not None and self.bank_domain is not None and self.bank_positions is not None
+        assert self.key_encoder is not None
         self.bank, self.bank_domain, self.bank_positions = (
             t.to(dev) for t in (self.bank, self.bank_domain, self.bank_positions)
         )

@@ -37,6 +37,7 @@ def relaxation_factor(epoch: int, epochs: int, gamma: float = 10.0) -> float:
 class RelaxedWeight:
     """λ with InCloud's constraint relaxation over the epochs (shared by the structure and CCL parts)."""
 
+    part_name: str  # set by register_part on the class it is mixed into
     weight: float
     adjust_weight: bool
     epochs: int | None
