@@ -2,7 +2,7 @@
 
 A refactor must leave every number exactly as it was. This test runs each method preset through the
 tiny protocol (seed 0, one torch thread) and compares the recall matrices (test and validation) with
-those recorded in ``tests/golden/tiny_recall.json``, exactly. CASSPR-small costs several times the other
+those recorded for this CPU model in ``tests/golden/tiny_recall-<cpu>.json``, exactly. CASSPR-small costs several times the other
 two on a CPU, so its runs stop after two domains (the second still trains with a teacher, the memory
 and every part of the method); PointNetVLAD-small and MinkLoc3D-small run all four.
 
@@ -10,9 +10,10 @@ A change that is meant to move the numbers (a new default, a fixed bug) rewrites
 
     KDFPLUS_UPDATE_GOLDEN=1 .venv/bin/pytest tests/test_golden.py -n 2
 
-and the commit says why. The file records the CPU and the torch build it was written on: float
-rounding differs between CPU families, so on another one the comparison is skipped (with the reason),
-never loosened.
+and the commit says why (rewrite every CPU's file that the change moves, on a machine of that CPU). Each
+file records the CPU and the torch build it was written on: float rounding differs between CPU families,
+so each family has its own file, and on a CPU with none (or another torch) the comparison is skipped with
+the reason, never loosened.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 from pathlib import Path
 
 import pytest
@@ -29,7 +31,6 @@ from kdfplus_pl.cli import config_dir
 from kdfplus_pl.protocol import run
 from kdfplus_pl.provenance import machine_info
 
-GOLDEN = Path(__file__).parent / "golden" / "tiny_recall.json"
 UPDATE = os.environ.get("KDFPLUS_UPDATE_GOLDEN") == "1"
 METHODS = sorted(p.stem for p in (Path(config_dir()) / "method").glob("*.yaml"))
 BACKBONES = {"pointnetvlad_small": 4, "minkloc3d_small": 4, "casspr_small": 2}  # domains run
@@ -41,8 +42,17 @@ def _platform() -> dict:
     return {"cpu": m["cpu"], "machine": platform.machine(), "torch": torch.__version__}
 
 
+def golden_file(cpu: str) -> Path:
+    """This CPU model's file: ``AMD EPYC`` → ``tiny_recall-amd-epyc.json``."""
+    slug = re.sub(r"[^a-z0-9]+", "-", re.sub(r"\((r|tm)\)", "", cpu.lower())).strip("-")
+    return Path(__file__).parent / "golden" / f"tiny_recall-{slug}.json"
+
+
+GOLDEN = golden_file(_platform()["cpu"])
+
+
 def _recorded() -> dict:
-    return json.loads(GOLDEN.read_text()) if GOLDEN.exists() else {"platform": _platform(), "runs": {}}
+    return json.loads(GOLDEN.read_text()) if GOLDEN.exists() else {"platform": None, "runs": {}}
 
 
 @pytest.fixture
@@ -64,8 +74,8 @@ def test_recall_matrices_are_the_recorded_ones(method, backbone, compose_cfg, ti
     recorded = _recorded()
     if not UPDATE and recorded["platform"] != _platform():
         pytest.skip(
-            f"golden matrices were recorded on {recorded['platform']}, this is {_platform()}: "
-            f"rewrite them here with KDFPLUS_UPDATE_GOLDEN=1 to compare"
+            f"{GOLDEN.name} was recorded on {recorded['platform']}, this is {_platform()}: "
+            f"record this machine's with KDFPLUS_UPDATE_GOLDEN=1 (at a commit whose numbers are known good) to compare"
         )
     overrides = [
         f"output.root={tmp_path}",
@@ -101,3 +111,9 @@ def _write(key: str, got: dict) -> None:
         data["runs"][key] = got
         data["runs"] = dict(sorted(data["runs"].items()))
         GOLDEN.write_text(json.dumps(data, indent=1) + "\n")
+
+
+def test_each_cpu_model_has_its_own_file():
+    assert golden_file("AMD EPYC").name == "tiny_recall-amd-epyc.json"
+    assert golden_file("Intel(R) Xeon(R) Processor").name == "tiny_recall-intel-xeon-processor.json"
+    assert golden_file("AMD EPYC") != golden_file("Intel(R) Xeon(R) Processor")
