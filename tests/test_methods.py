@@ -158,6 +158,19 @@ def test_scalar_shorthands_mean_the_block_they_name(compose_cfg):
     assert [p.weight for p in on.parts if p.part_name == "rehearsal"] == [0.08]  # the paper's ω by default
 
 
+def test_which_methods_run_the_teacher_on_the_current_clouds(compose_cfg):
+    """Declared by each part (MethodPart.needs_teacher_on_current): one more teacher forward a step."""
+    from omegaconf import OmegaConf
+
+    def method(*overrides):
+        return build_method(OmegaConf.to_container(compose_cfg(*overrides).method))
+
+    assert not method("method=kdf").teacher_on_current  # the ranking over memory candidates only
+    assert method("method=kdf", "method.distill.candidates=mixed").teacher_on_current
+    assert method("method=lwf").teacher_on_current and method("method=incloud").teacher_on_current
+    assert not method("method=finetune").teacher_on_current
+
+
 def test_memory_smaller_than_domains_and_domain_smaller_than_share(compose_cfg, tmp_path):
     with pytest.raises(ConfigError, match="smaller than the number of domains"):
         run(compose_cfg(f"output.root={tmp_path}", "method=kdf_plus", "method.memory.num_pairs=3"))

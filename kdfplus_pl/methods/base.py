@@ -34,6 +34,9 @@ class MethodPart:
     part_name = "part"
     needs_teacher = False
     needs_memory = False
+    #: True when the part reads the teacher's embeddings of the current clouds too, not only of the memory's
+    #: (one more teacher forward a step): LwF, InCloud's structure term, ranking KD over mixed candidates.
+    needs_teacher_on_current = False
 
     def on_domain_start(self, module, domain_id: int) -> None:
         """Before ``fit`` on a domain (snapshot what the part needs)."""

@@ -75,7 +75,7 @@ class Method:
 
     @property
     def teacher_on_current(self) -> bool:
-        return any(getattr(p, "needs_teacher_on_current", False) for p in self.parts)
+        return any(p.needs_teacher_on_current for p in self.parts)
 
 
 def _part(name: str, kwargs: dict[str, Any], where: str) -> MethodPart:

@@ -66,10 +66,7 @@ class RankingDistillation(MethodPart):
             float(temperature),
             candidates,
         )
-
-    @property
-    def needs_teacher_on_current(self) -> bool:
-        return self.candidates == "mixed"
+        self.needs_teacher_on_current = candidates == "mixed"  # the teacher ranks the whole batch
 
     def loss(self, module, batch, out):
         mem = out["memory_index"]
