@@ -14,11 +14,11 @@ RESULT_METHODS   ?= finetune lwf ewc incloud ccl micl kdf kdf_plus incloud_plus 
 RESULT_SEEDS     ?= 0 1 2
 # The columns of Table II at the results scale (512 points): MinkLoc3D and CASSPR on 0.08 voxels
 # (docs/backbones.md). CASSPR-small is the slow one (16-28 min a run here on one thread, a few times the
-# other two; docs/results.md has the wall times);
+# other two; docs/results_v2.md has the wall times);
 # `make results RESULT_BACKBONES="pointnetvlad_small minkloc3d_small"` skips it.
 RESULT_BACKBONES ?= pointnetvlad_small minkloc3d_small casspr_small
 RESULT_ABLATIONS ?= kdf_plus_random_sampling kdf_plus_no_rehearsal kdf_plus_mix kdf_plus_max_replacement kdf_plus_no_fusion kdf_plus_auto_fusion
-# Table V's backbone: MinkLoc3D as in the paper, at the results scale; docs/results.md has it on both
+# Table V's backbone: MinkLoc3D as in the paper, at the results scale; docs/results_v2.md has it on both
 # minkloc3d_small and pointnetvlad_small (`make results ABLATION_BACKBONE=pointnetvlad_small`).
 ABLATION_BACKBONE ?= minkloc3d_small
 ABLATION_SEEDS   ?= 0 1 2

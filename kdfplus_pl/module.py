@@ -91,7 +91,7 @@ class ContinualLPRModule(L.LightningModule):
         self.loss_head = LossHead(backbone.gem_dim, hidden=int(head.get("hidden", 128))) if head else None
         self.head_lr_scale = float(head.get("lr_scale", 0.5)) if head else 1.0
         # The paper trains the head "jointly with the entire model": its MSE reaches the backbone. Detaching
-        # its input (an option, for the plasticity diagnosis in docs/results.md) keeps the backbone's
+        # its input (an option, for the plasticity diagnosis in docs/results_v2.md) keeps the backbone's
         # gradient to L_PR, L_KD and L_Rehearsal alone.
         self.head_detach_input = bool(head.get("detach_input", False)) if head else False
         self.teacher: nn.Module | None = None

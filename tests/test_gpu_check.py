@@ -29,7 +29,7 @@ def test_gpu_check_runs_without_hydra_optuna_or_wandb():
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout
     # The reference runs on one thread, the check on all of them: GEMM blocking may then round differently
-    # (2.96e-08 on this AMD EPYC, 0 on the machines of earlier sessions), so "the same" means float32 rounding.
+    # (2.96e-08 on an AMD EPYC, 0 on other machines), so "the same" means float32 rounding.
     forward = [l for l in out.splitlines() if l.startswith("engine torch: forward on cpu vs CPU reference")]
     assert len(forward) == 1, out
     assert float(forward[0].rsplit(" ", 1)[1]) < 1e-6, forward[0]

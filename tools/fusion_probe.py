@@ -9,7 +9,7 @@ student, α = 1 the teacher) and prints Recall@1 on every domain seen so far, on
 ``--recompute-bn`` adds, for each α, a row with the BatchNorm statistics re-estimated on the current
 domain's training clouds (the usual repair after weight averaging, SWA's ``update_bn``), to tell a
 statistics mismatch from a genuine interpolation between the two models.
-Written for the fusion diagnosis of docs/results.md (MinkLoc3D); works for any backbone and method
+Written for the fusion diagnosis of docs/results_v2.md (MinkLoc3D); works for any backbone and method
 whose run has a teacher.
 """
 
