@@ -64,7 +64,7 @@ SPEC_KEYS = (
     "storage",
 )
 # The numeric results of a protocol run (its summary / results.json): report.write_results_json's metrics
-# and protocol._finish's extras, ``val.<key>`` for the validation split's block. Neither module exposes
+# and protocol.results.finish's extras, ``val.<key>`` for the validation split's block. Neither module exposes
 # them as a list, so this is the one place; test_local_sweep_three_trials_kdf_plus checks it against a
 # real run's results.json.
 TEST_OBJECTIVES = ("mean_recall_at_1", "forgetting", "forgetting_common")  # figures of the test sets

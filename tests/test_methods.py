@@ -247,16 +247,16 @@ def test_teacher_unchanged_by_a_domain_of_training(compose_cfg, tiny_stores):
 
 
 def test_boundary_order_fuse_evaluate_select(compose_cfg, tiny_stores, tmp_path, monkeypatch):
-    import kdfplus_pl.protocol as protocol
+    import kdfplus_pl.protocol.boundary as boundary
     from kdfplus_pl.callbacks import MemoryUpdate
     from kdfplus_pl.methods.fusion import KnowledgeFusion
 
     calls = []
-    orig_fuse, orig_eval, orig_mem = KnowledgeFusion.on_domain_end, protocol.evaluate_splits, MemoryUpdate.on_domain_end
+    orig_fuse, orig_eval, orig_mem = KnowledgeFusion.on_domain_end, boundary.evaluate_splits, MemoryUpdate.on_domain_end
     monkeypatch.setattr(
         KnowledgeFusion, "on_domain_end", lambda self, *a: (calls.append("fuse"), orig_fuse(self, *a))[1]
     )
-    monkeypatch.setattr(protocol, "evaluate_splits", lambda *a, **k: (calls.append("eval"), orig_eval(*a, **k))[1])
+    monkeypatch.setattr(boundary, "evaluate_splits", lambda *a, **k: (calls.append("eval"), orig_eval(*a, **k))[1])
     monkeypatch.setattr(MemoryUpdate, "on_domain_end", lambda self, *a: (calls.append("select"), orig_mem(self, *a))[1])
     run(
         compose_cfg(

@@ -57,11 +57,11 @@ def test_resume_with_changed_settings_says_what_changed(compose_cfg, tiny_stores
 
 def test_a_resume_checks_the_interrupted_domains_checkpoint_once(compose_cfg, tiny_stores, tmp_path, monkeypatch):
     """Hashing and loading a large checkpoint takes about a second: the log setup and the training share it."""
-    import kdfplus_pl.protocol as protocol
+    import kdfplus_pl.protocol.state as state
 
     run(compose_cfg(*ONE, f"output.run_dir={tmp_path / 'run'}"))
-    checked, check = [], protocol.resume_checkpoint
-    monkeypatch.setattr(protocol, "resume_checkpoint", lambda d: checked.append(Path(d).name) or check(d))
+    checked, check = [], state.resume_checkpoint
+    monkeypatch.setattr(state, "resume_checkpoint", lambda d: checked.append(Path(d).name) or check(d))
     summary = run(compose_cfg("protocol.stop_after=2", *ONE[1:], f"output.run_dir={tmp_path / 'run'}"))
     assert summary["completed_steps"] == 2
     assert len(checked) == 1 and checked[0].startswith("1_"), checked

@@ -58,7 +58,7 @@ def test_offline_wandb_run_holds_the_recall_table_and_summary(compose_cfg, tiny_
 def test_a_failed_run_finishes_its_wandb_run_as_failed(compose_cfg, tiny_stores, tmp_path, monkeypatch):
     import wandb
 
-    import kdfplus_pl.protocol as protocol
+    import kdfplus_pl.protocol.boundary as boundary
 
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
@@ -73,7 +73,7 @@ def test_a_failed_run_finishes_its_wandb_run_as_failed(compose_cfg, tiny_stores,
     def broken(*a, **k):
         raise RuntimeError("evaluation failed")
 
-    monkeypatch.setattr(protocol, "evaluate_splits", broken)
+    monkeypatch.setattr(boundary, "evaluate_splits", broken)
     cfg = compose_cfg(
         f"output.root={tmp_path}",
         "logger=wandb",
@@ -90,10 +90,10 @@ def test_a_failed_run_finishes_its_wandb_run_as_failed(compose_cfg, tiny_stores,
 
 def test_wandb_mode_disabled_means_no_wandb_logger(compose_cfg, tmp_path, monkeypatch, capsys):
     """WANDB_MODE=disabled is honoured (Lightning would turn it into an offline run)."""
-    from kdfplus_pl.protocol import _make_loggers
+    from kdfplus_pl.protocol.trainer import make_loggers
 
     monkeypatch.setenv("WANDB_MODE", "disabled")
-    loggers = _make_loggers(compose_cfg("logger=wandb"), tmp_path, {})
+    loggers = make_loggers(compose_cfg("logger=wandb"), tmp_path, {})
     assert [type(lg).__name__ for lg in loggers] == ["ResumableCSVLogger"]
     assert "WANDB_MODE=disabled: no wandb logging" in capsys.readouterr().out
     assert not (tmp_path / "wandb").exists()

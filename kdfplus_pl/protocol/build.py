@@ -1,0 +1,142 @@
+"""Building a run's model from its config, and the checks that must fail before any training: the method
+and backbone build, this machine has what the config asks for, the memory and the validation split fit
+the domains."""
+
+from __future__ import annotations
+
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from kdfplus_pl.data.store import DomainStore
+from kdfplus_pl.errors import ConfigError
+from kdfplus_pl.memory.policies import equal_shares
+from kdfplus_pl.methods.compose import build_method
+from kdfplus_pl.module import ContinualLPRModule
+from kdfplus_pl.protocol.boundary import eval_splits
+
+
+def instantiate_backbone(cfg: DictConfig) -> torch.nn.Module:
+    """The backbone of ``cfg``; a key it does not take is a ConfigError naming its preset."""
+    from hydra.errors import InstantiationException
+
+    try:
+        return instantiate(cfg.backbone.model)
+    except InstantiationException as e:
+        raise ConfigError(
+            f"backbone.model (backbone={cfg.backbone.name}): {e.__cause__ or e}. Check the keys "
+            f"against conf/backbone/{cfg.backbone.name}.yaml."
+        ) from e
+
+
+def check_buildable(cfg: DictConfig) -> None:
+    """The method and the backbone build from ``cfg``, and this machine has what it asks for
+    (check_environment): a typo fails here, before hours of data preparation.
+
+    The backbone is built on the meta device (no memory, no weights, no RNG state that matters: the run
+    seeds itself right before building the real one).
+    """
+    build_method(OmegaConf.to_container(cfg.method, resolve=True))
+    with torch.device("meta"):
+        instantiate_backbone(cfg)
+    check_environment(cfg)
+
+
+def check_environment(cfg: DictConfig) -> None:
+    """What this machine must have for ``cfg``: a CUDA GPU for trainer=gpu, the extras a logger needs.
+
+    Otherwise Lightning and Hydra fail only at the first domain's training, after the data preparation
+    and the untrained evaluation, with a traceback that does not say what to install.
+    """
+    accel = str(cfg.trainer.get("accelerator", "cpu"))
+    if accel in ("gpu", "cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"trainer.accelerator={accel}, but this torch ({torch.__version__}) sees no CUDA GPU. Fix: run on a "
+                "GPU node with your cluster's CUDA build of torch 2.11-2.14 (docs/cluster.md, step 1; `make setup` "
+                "installs the CPU build), or use trainer=default."
+            )
+        devices = cfg.trainer.get("devices", 1)
+        if isinstance(devices, int) and devices > torch.cuda.device_count():
+            raise ConfigError(
+                f"trainer.devices={devices}, but only {torch.cuda.device_count()} CUDA GPU(s) are "
+                "visible. Fix: lower trainer.devices or ask the scheduler for more GPUs."
+            )
+    for name, spec in (cfg.get("logger") or {}).items():
+        if spec is not None and "wandb" in str(spec.get("_target_", "")).lower():
+            try:
+                import wandb  # noqa: F401
+            except ImportError as exc:
+                raise ConfigError(
+                    f'logger={name} needs wandb ({exc}). Fix: pip install -e ".[wandb]", or use logger=csv.'
+                ) from exc
+
+
+def build_module(cfg: DictConfig) -> ContinualLPRModule:
+    backbone = instantiate_backbone(cfg)
+    method = build_method(OmegaConf.to_container(cfg.method, resolve=True))
+    return ContinualLPRModule(
+        backbone,
+        margin=cfg.loss.margin,
+        lr=cfg.optim.lr * float(cfg.backbone.get("lr_scale", 1.0)),  # a network's own step (conf/backbone)
+        weight_decay=cfg.optim.weight_decay,
+        lr_milestones=list(cfg.optim.lr_milestones),
+        lr_gamma=cfg.optim.lr_gamma,
+        augment=cfg.data.augment,
+        seed=cfg.seed,
+        method=method,
+        log_every_n_steps=cfg.log_every_n_steps,
+        log_grad_norms=bool(cfg.get("log_grad_norms", False)),
+        max_nonfinite_steps=cfg.loss.get("max_nonfinite_steps", 10),
+    )
+
+
+def check_memory_fits(cfg: DictConfig, stores: list[DomainStore]) -> None:
+    """A memory smaller than the protocol, or a domain smaller than its share, fails before training."""
+    mem = cfg.method.get("memory")
+    if not mem:
+        return
+    num_pairs, T = int(mem.num_pairs), len(stores)
+    if num_pairs < 1:
+        raise ConfigError(
+            f"method.memory.num_pairs={num_pairs} must be >= 1 (paper: 256 pairs = 512 clouds): "
+            f"method '{cfg.method.name}' replays a memory. Use method=finetune for none."
+        )
+    if num_pairs < T:
+        raise ConfigError(
+            f"method.memory.num_pairs={num_pairs} is smaller than the number of domains ({T}): "
+            "every domain needs at least one pair. Paper: 256 pairs (512 clouds)."
+        )
+    for t, store in enumerate(stores[:-1]):  # the last domain's pairs are never replayed
+        share = max(equal_shares(num_pairs, t + 1)) if mem.policy == "equal_domain" else num_pairs // (t + 1)
+        anchors = int((store.positives.counts() > 0).sum())
+        if anchors < share:
+            raise ConfigError(
+                f"domain '{store.name}' has {anchors} training clouds with a positive but its memory share "
+                f"is {share} pairs. Fix: lower method.memory.num_pairs or use a larger domain."
+            )
+
+
+def check_validation(cfg: DictConfig, stores: list[DomainStore]) -> None:
+    """eval.split=val needs every domain's validation split; say which store lacks one before training."""
+    if "val" in eval_splits(cfg) and "test" not in eval_splits(cfg):
+        missing = [st.name for st in stores if not st.has_validation]
+        if missing:
+            raise ConfigError(
+                f"eval.split=val, but the domain(s) {missing} have no validation split (prepared with "
+                "validation.fraction=0). Fix: data.validation.fraction=0.1 (the default), or "
+                "eval.split=test."
+            )
+
+
+def check_boundary_choices(module: ContinualLPRModule, stores: list[DomainStore]) -> None:
+    """A part that chooses at the boundaries (method.fusion.alpha=auto) reads each later domain's
+    validation split: a store without one fails before training, naming the fix."""
+    choosers = [p.part_name for p in module.parts if p.chooses_at_boundary]
+    missing = [st.name for st in stores[1:] if not st.has_validation]
+    if choosers and missing:
+        raise ConfigError(
+            f"method '{module.method.name}': {choosers} choose a setting at each boundary on the "
+            f"validation split, but the domain(s) {missing} have none (validation.fraction=0). Fix: "
+            "data.validation.fraction=0.1 (the default), or a fixed setting (method.fusion.alpha=0.5)."
+        )

@@ -1,0 +1,126 @@
+"""The end of a run: results.json over the completed steps, the figures, the printed tables."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from kdfplus_pl.config import is_joint
+from kdfplus_pl.data.store import DomainStore
+from kdfplus_pl.loggers import log_recall_matrix
+from kdfplus_pl.protocol.state import RunState
+from kdfplus_pl.provenance import code_commit, generator_version, machine_info
+from kdfplus_pl.report import (
+    format_recall_table,
+    plot_curves,
+    plot_recall_heatmap,
+    recall_summary,
+    write_results_json,
+)
+
+
+def peak_memory_mb() -> dict[str, float]:
+    """Peak resident memory of this process and of its largest finished child (data workers, generation)."""
+    import resource
+    import sys
+
+    kb = 1024.0**2 if sys.platform == "darwin" else 1024.0  # ru_maxrss: bytes on macOS, kilobytes on Linux
+    return {
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / kb,
+        "peak_rss_children_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / kb,
+    }
+
+
+def finish(
+    cfg: DictConfig,
+    state: RunState,
+    stores: list[DomainStore],
+    module_parts: list,
+    run_dir: Path,
+    loggers: list,
+    t_start: float,
+) -> dict[str, Any]:
+    """results.json over the completed steps (test figures at the top level, the validation split's in
+    its ``val`` block), plots and the printed tables."""
+    names, T = state.names, len(state.names)
+    k = state.done + 1
+    # The joint upper bound is its own row in the tables ("Joint" in the paper's), not fine-tuning.
+    method = "joint" if is_joint(cfg) else cfg.method.name
+
+    # A run stopped early (protocol.stop_after) reports the protocol of its first k domains.
+    def first_k(M: list[list[float | None]]) -> list[list[float | None]]:
+        return [row[:k] for row in M[:k]]
+
+    def first(v: list | None) -> list | None:
+        return None if v is None else v[:k]
+
+    R, R_val = first_k(state.test.R), first_k(state.val.R)
+    val = None
+    if state.val.evaluated():
+        val = {
+            **recall_summary(names[:k], R_val, first_k(state.val.R1pct)),
+            "untrained_recall_at_1": first(state.val.untrained),
+            "recall_at_1_per_group": state.val.per_group,
+        }
+    results = write_results_json(
+        run_dir / "results.json",
+        domains=names[:k],
+        recall_at_1=R,
+        recall_at_1pct=first_k(state.test.R1pct),
+        method=method,
+        backbone=cfg.backbone.name,
+        seed=int(cfg.seed),
+        config=OmegaConf.to_container(cfg, resolve=True),
+        extra={
+            "val": val,
+            "eval_split": str(cfg.eval.get("split", "both")),
+            "batch_size_history": state.batch_history,
+            "run_dir": str(run_dir),
+            "untrained_recall_at_1": first(state.test.untrained),
+            "wall_time_s": time.perf_counter() - t_start,
+            "completed_steps": k,
+            "protocol_domains": names,
+            "train_steps": state.step_offset,
+            "recall_at_1_per_group": state.test.per_group,
+            "nonfinite_steps_skipped": state.nonfinite_steps,
+            "parts": {p.part_name: p.summary() for p in module_parts if p.summary()},
+            "eval_time_s": state.eval_seconds,
+            "machine": machine_info(),
+            "code_commit": code_commit(),
+            "generator_version": generator_version([st.manifest for st in stores]),
+            **peak_memory_mb(),
+        },
+    )
+    tested = state.test.evaluated()
+    heatmap = None
+    if tested:
+        heatmap = plot_recall_heatmap(
+            names[:k], R, run_dir / "recall_matrix.png", title=f"{method} / {cfg.backbone.name}: Recall@1, test sets"
+        )
+        plot_curves(names[:k], R, run_dir / "curves.png")
+    if val is not None:
+        val_heatmap = plot_recall_heatmap(
+            names[:k],
+            R_val,
+            run_dir / "recall_matrix_val.png",
+            title=f"{method} / {cfg.backbone.name}: Recall@1, validation split",
+        )
+        log_recall_matrix(loggers, names[:k], R_val, heatmap_png=val_heatmap, prefix="val/")
+        heatmap = heatmap or val_heatmap
+    log_recall_matrix(loggers, names[:k], R, heatmap_png=heatmap if tested else None, summary=results)
+    if tested:
+        print(format_recall_table(names[:k], R, title="test sets (the published protocol)"), flush=True)
+    if val is not None:
+        print(format_recall_table(names[:k], R_val, title="validation split (what settings are chosen on)"), flush=True)
+    if k < T:
+        print(f"[kdfplus] stopped after step {k}/{T} (protocol.stop_after); rerun without it to continue.", flush=True)
+    print(f"[kdfplus] results: {run_dir / 'results.json'}  heatmap: {heatmap}", flush=True)
+    print(
+        f"[kdfplus] wall time {results['wall_time_s']:.0f} s, peak memory {results['peak_rss_mb']:.0f} MB "
+        f"(largest child process {results['peak_rss_children_mb']:.0f} MB)",
+        flush=True,
+    )
+    return {"run_dir": str(run_dir), **results}

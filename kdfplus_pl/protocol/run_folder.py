@@ -1,0 +1,84 @@
+"""The run folder: a deterministic name (the SLURM job id, or a hash of the settings that change a result),
+so that a rerun of the same command finds its own checkpoints."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from kdfplus_pl.config import is_joint
+from kdfplus_pl.utils import slurm_job
+
+# Keys that do not change a run's numbers; they are left out of the run-directory hash
+# so that, e.g., a rerun without `protocol.stop_after` resumes the same run.
+NON_RESULT_KEYS = (
+    "output",
+    "logger",
+    "sweep",
+    "protocol.stop_after",
+    "data.num_workers",
+    "data.root",
+    "trainer.enable_progress_bar",
+    "eval.batch_size",
+    "log_every_n_steps",
+    "log_grad_norms",
+    "checkpoint",
+    "loss.max_nonfinite_steps",
+)
+
+
+# Keys added after runs were named by this hash: left out of it while they hold the value that gives the
+# numbers of the runs named before them, so those runs' folders (and a resumed queue) keep their names.
+LATER_KEYS = {"data.generator": 2, "backbone.lr_scale": 1.0}
+
+LATER_SOURCE_KEYS = {"generator": 2}  # in every domain's source (protocol.domains.<name>.source)
+
+
+def _drop_later_keys(plain: dict) -> None:
+    for dotted, value in LATER_KEYS.items():
+        head, _, key = dotted.rpartition(".")
+        parent = plain.get(head) if head else plain
+        if isinstance(parent, dict) and parent.get(key) == value:
+            del parent[key]
+    for domain in ((plain.get("protocol") or {}).get("domains") or {}).values():
+        source = domain.get("source") if isinstance(domain, dict) else None
+        for key, value in LATER_SOURCE_KEYS.items():
+            if isinstance(source, dict) and source.get(key) == value:
+                del source[key]
+
+
+def _drop(d: dict, dotted: str) -> None:
+    head, _, rest = dotted.partition(".")
+    if head in d:
+        if rest:
+            if isinstance(d[head], dict):
+                _drop(d[head], rest)
+        else:
+            del d[head]
+
+
+def run_id(cfg: DictConfig) -> str:
+    """Deterministic run name: method-backbone-seed-confighash, prefixed by the SLURM job id on a cluster.
+
+    The job id makes a requeued job find its own folder; the config hash keeps two different runs
+    started inside one allocation (salloc, a job running several commands) apart.
+    """
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    for key in NON_RESULT_KEYS:
+        _drop(plain, key)
+    _drop_later_keys(plain)
+    digest = hashlib.sha256(json.dumps(plain, sort_keys=True, default=str).encode()).hexdigest()[:10]
+    name = f"{cfg.method.name}-{cfg.backbone.name}-seed{cfg.seed}-{digest}"
+    if is_joint(cfg):
+        name = f"joint-{name}"
+    job = slurm_job()
+    return f"slurm-{job}-{name}" if job else name
+
+
+def resolve_run_dir(cfg: DictConfig) -> Path:
+    if cfg.output.get("run_dir"):
+        return Path(str(cfg.output.run_dir)).expanduser()
+    return Path(str(cfg.output.root)).expanduser() / run_id(cfg)
