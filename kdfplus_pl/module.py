@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from kdfplus_pl.data.augment import augment_batch
-from kdfplus_pl.data.datamodule import geometric_masks
+from kdfplus_pl.data.datasets import geometric_masks
 from kdfplus_pl.errors import TrainingDiverged
 from kdfplus_pl.faults import fault_point
 from kdfplus_pl.losses import BatchHardTripletLoss

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from kdfplus_pl.data.datamodule import PairDataset, geometric_masks
+from kdfplus_pl.data.datasets import PairDataset, geometric_masks
 from kdfplus_pl.losses import BatchHardTripletLoss
 from kdfplus_pl.models.casspr import CASSPR
 from kdfplus_pl.models.minkloc3d import MinkLoc3D

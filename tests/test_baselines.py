@@ -10,7 +10,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from kdfplus_pl.data.datamodule import DomainDataModule, geometric_masks
+from kdfplus_pl.data.datamodule import DomainDataModule
+from kdfplus_pl.data.datasets import geometric_masks
 from kdfplus_pl.losses import BatchHardTripletLoss
 from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.methods.ewc import EWC, estimate_fisher, ewc_penalty

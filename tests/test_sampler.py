@@ -88,7 +88,8 @@ def test_joint_datamodule_spans_every_domain(tiny_stores):
     """Joint training: one index space over all domains, each batch sample with its own domain id and positions."""
     import numpy as np
 
-    from kdfplus_pl.data.datamodule import DomainDataModule, geometric_masks
+    from kdfplus_pl.data.datamodule import DomainDataModule
+    from kdfplus_pl.data.datasets import geometric_masks
 
     dm = DomainDataModule(tiny_stores[0], 0, batch_start=8, seed=0, joint_stores=tiny_stores[1:])
     sizes = [len(st.train_idx) for st in tiny_stores]

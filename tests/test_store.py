@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from kdfplus_pl.data.datamodule import PairDataset, geometric_masks
+from kdfplus_pl.data.datasets import PairDataset, geometric_masks
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.data.store import DomainStore, Thresholds
 from kdfplus_pl.data.tuples import build_tuples

@@ -2,7 +2,7 @@
 
 Slot 2i is pair i's anchor, slot 2i+1 its positive. A memory sample carries
 its own domain id and that domain's thresholds, and ``is_memory = True``, so
-:func:`~kdfplus_pl.data.datamodule.geometric_masks` gives it positives only
+:func:`~kdfplus_pl.data.datasets.geometric_masks` gives it positives only
 among memory samples of its own domain (its partner at least) and makes every
 other domain a negative, as InCloud restricts memory tuples to memory.
 
@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from kdfplus_pl.data.datamodule import PairDataset, gather_by_part
+from kdfplus_pl.data.datasets import PairDataset, gather_by_part
 from kdfplus_pl.data.sampler import PairBatchSampler
 from kdfplus_pl.data.store import DomainStore
 from kdfplus_pl.data.tuples import Csr

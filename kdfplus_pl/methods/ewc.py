@@ -24,7 +24,7 @@ from collections.abc import Iterable, Iterator
 
 import torch
 
-from kdfplus_pl.data.datamodule import PairDataset, geometric_masks
+from kdfplus_pl.data.datasets import PairDataset, geometric_masks
 from kdfplus_pl.data.sampler import PairBatchSampler
 from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.methods.base import MethodPart, register_part

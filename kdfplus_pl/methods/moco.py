@@ -114,7 +114,7 @@ class ContrastiveBank:
         clouds (every domain's under joint training), then the memory slots (inside that space under ``mix``)."""
         from torch.utils.data import DataLoader
 
-        from kdfplus_pl.data.datamodule import _identity
+        from kdfplus_pl.data.datasets import identity_collate
 
         dm = module.trainer.datamodule
         assert self.key_encoder is not None, "on_domain_start makes the key encoder"
@@ -123,7 +123,7 @@ class ContrastiveBank:
         datasets = [dm.train_set] + ([dm.memory] if dm.memory is not None and not mixed else [])
         keys, domains, positions = [], [], []
         for ds in datasets:
-            for batch in DataLoader(ds, batch_size=dm.eval_batch_size, shuffle=False, collate_fn=_identity):
+            for batch in DataLoader(ds, batch_size=dm.eval_batch_size, shuffle=False, collate_fn=identity_collate):
                 keys.append(enc(batch["clouds"].to(module.device)).float())
                 domains.append(batch["domain"].to(module.device))
                 positions.append(batch["positions"].to(module.device))
