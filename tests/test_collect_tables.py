@@ -19,7 +19,7 @@ def _result(method: dict, mode: str = "sequential") -> dict:
         "mean_recall_at_1": 50.0,
         "forgetting": 10.0,
         "forgetting_common": 10.0,
-        "method": method["name"],
+        "method": "joint" if mode == "joint" else method["name"],
         "backbone": "pnv",
         "seed": 0,
         "config": {"method": method, "protocol": {"mode": mode}},
@@ -29,7 +29,7 @@ def _result(method: dict, mode: str = "sequential") -> dict:
 def test_each_run_goes_to_its_table():
     dest = collect_tables.destination
     assert dest(_result({"name": "finetune"})) == ("table2", None)
-    assert dest(_result({"name": "finetune"}, mode="joint")) == ("table2", "_joint")
+    assert dest(_result({"name": "finetune"}, mode="joint")) == ("table2", None)
     assert dest(_result({"name": "kdf_plus", "rehearsal": {"weight": 0.08}})) == ("table2", None)
     assert dest(_result({"name": "kdf_plus", "rehearsal": {"weight": 0.5}})) == ("table4", "_w0.5")
     assert dest(_result({"name": "kdf_plus_no_fusion", "rehearsal": {"weight": 0.08}})) == ("table5", None)
@@ -46,7 +46,7 @@ def test_collect_writes_the_trimmed_copies(tmp_path, capsys):
         (run / "results.json").write_text(json.dumps(_result(method, mode)))
         runs.append(str(run))
     collect_tables.main([str(tmp_path / "out"), *runs, str(tmp_path / "unfinished")])
-    assert (tmp_path / "out" / "table2" / "finetune_joint-pnv-seed0.json").exists()
+    assert (tmp_path / "out" / "table2" / "joint-pnv-seed0.json").exists()
     assert (tmp_path / "out" / "table4" / "kdf_plus_w0.01-pnv-seed0.json").exists()
     err = capsys.readouterr().err
     assert "skipping" in err and "unfinished" in err

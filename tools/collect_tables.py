@@ -2,7 +2,7 @@
 
     .venv/bin/python tools/collect_tables.py OUT RUN_DIR [RUN_DIR ...]
 
-OUT/table2: Table II's and Fig. 5's rows (the joint model as ``finetune_joint``); OUT/table5: the
+OUT/table2: Table II's and Fig. 5's rows (and the joint model, ``joint``); OUT/table5: the
 ablations of KDF+ (``kdf_plus_*`` presets); OUT/table4: KDF+ at another rehearsal weight ω, tagged
 ``_w<ω>`` (KDF+ at the paper's ω = 0.08 is the Table II row). Each goes through ``kdfplus-report
 --collect``, so the copies are the same trimmed summaries it writes. A run without results.json (not
@@ -26,7 +26,7 @@ def destination(result: dict) -> tuple[str, str | None]:
     cfg = result["config"]
     method = cfg["method"]
     if (cfg.get("protocol") or {}).get("mode") == "joint":
-        return "table2", "_joint"
+        return "table2", None  # its results.json already names it "joint"
     if method["name"].startswith("kdf_plus_"):
         return "table5", None
     omega = ((method.get("rehearsal") or {}).get("weight")) if method["name"] == "kdf_plus" else None
