@@ -209,7 +209,7 @@ def test_a_worker_refuses_several_devices_before_any_trial(tmp_path, monkeypatch
     path = _spec(tmp_path, {"optim.lr": "interval(0.1, 0.2)"}, [])
     spec = sweep.load_spec(str(path))
     storage = sweep.storage_for(spec, None, tmp_path / "sweep")
-    monkeypatch.setattr(sweep, "run_trial", lambda *a, **k: [1.0])
+    monkeypatch.setattr(sweep.workers, "run_trial", lambda *a, **k: [1.0])
     with pytest.raises(ConfigError, match="one device per trial") as exc:
         sweep.worker(spec, storage, tmp_path / "sweep", overrides, n_trials=2)
     assert "trainer.devices=1" in str(exc.value) and "array tasks" in str(exc.value)
@@ -227,7 +227,7 @@ def test_a_worker_that_is_a_ddp_rank_above_zero_refuses(tmp_path, monkeypatch):
     record.parent.mkdir(parents=True)
     record.write_text(json.dumps({"number": 3, "params": {"optim.lr": 0.15}}))
     calls = []
-    monkeypatch.setattr(sweep, "run_trial", lambda *a, **k: calls.append(a))
+    monkeypatch.setattr(sweep.workers, "run_trial", lambda *a, **k: calls.append(a))
     with pytest.raises(ConfigError, match="rank 1"):
         sweep.worker(spec, storage, root, [], n_trials=5)
     assert calls == [] and optuna.get_all_study_names(storage) == []
@@ -270,7 +270,7 @@ def test_a_crashed_or_nan_trial_is_failed_and_the_worker_goes_on(tmp_path, monke
             raise ValueError("objective is not finite")  # what run_trial raises for NaN
         return [o]
 
-    monkeypatch.setattr(sweep, "run_trial", fake_trial)
+    monkeypatch.setattr(sweep.workers, "run_trial", fake_trial)
     assert sweep.worker(spec, storage, tmp_path / "s", [], n_trials=3) == 3
     states = [t.state for t in sweep.open_study(spec, storage).get_trials()]
     assert states == [TrialState.FAIL, TrialState.FAIL, TrialState.COMPLETE]
@@ -303,7 +303,7 @@ def test_a_worker_stops_after_max_failures_trials_in_a_row(tmp_path, monkeypatch
     def fake_trial(*a, **k):
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(sweep, "run_trial", fake_trial)
+    monkeypatch.setattr(sweep.workers, "run_trial", fake_trial)
     with pytest.raises(SystemExit) as exc:
         sweep.main(["worker", spec["path"], "--root", str(root), "--n-trials", "10", "--max-failures", "2"])
     assert exc.value.code == 2
@@ -328,7 +328,7 @@ def test_a_trial_reaped_while_its_worker_lives_is_noted_and_the_worker_goes_on(t
             raise o
         return [o]
 
-    monkeypatch.setattr(sweep, "run_trial", fake_trial)
+    monkeypatch.setattr(sweep.workers, "run_trial", fake_trial)
     assert sweep.worker(spec, storage, root, [], n_trials=10, max_trials=3) == 3
     trials = sweep.open_study(spec, storage).get_trials()
     assert [t.state for t in trials[:3]] == [TrialState.FAIL, TrialState.FAIL, TrialState.COMPLETE]
@@ -376,7 +376,7 @@ def test_a_reaped_trials_copy_runs_when_the_budget_is_otherwise_spent(tmp_path, 
     stale = study.ask(spec["space"])
     (root / "heartbeats").mkdir(parents=True)
     assert sweep.reap(spec, storage, root, grace=-1) == [stale.number]
-    monkeypatch.setattr(sweep, "run_trial", lambda *a, **k: [2.0])
+    monkeypatch.setattr(sweep.workers, "run_trial", lambda *a, **k: [2.0])
     assert sweep.worker(spec, storage, root, [], n_trials=2) == 1  # the copy, and nothing more
     trials = sweep.open_study(spec, storage).get_trials()
     assert [t.state for t in trials] == [TrialState.COMPLETE, TrialState.FAIL, TrialState.COMPLETE]
@@ -477,7 +477,7 @@ def test_integer_intervals(tmp_path):
     trial = sweep.open_study(spec, sweep.storage_for(spec, None, tmp_path / "s")).ask(spec["space"])
     cfg = sweep.preflight(spec, [], tmp_path / "s")
     assert cfg.method.memory.num_pairs == 8 and isinstance(cfg.method.memory.num_pairs, int)
-    cfg = sweep._compose(sweep._trial_overrides(spec, trial.params, trial.number, [], tmp_path / "s"))
+    cfg = sweep.trials._compose(sweep.trials._trial_overrides(spec, trial.params, trial.number, [], tmp_path / "s"))
     assert cfg.method.memory.num_pairs == trial.params["method.memory.num_pairs"]
     assert isinstance(trial.params["method.memory.num_pairs"], int)
 
@@ -485,7 +485,7 @@ def test_integer_intervals(tmp_path):
 # ----------------------------------------------------------------- the test sets are never tuned on by default
 def test_a_study_ranking_on_a_test_figure_refuses_without_the_flag(tmp_path, monkeypatch, capsys):
     spec, storage, root = _simple(tmp_path, objectives=("mean_recall_at_1",))
-    monkeypatch.setattr(sweep, "run_trial", lambda *a, **k: [50.0])
+    monkeypatch.setattr(sweep.workers, "run_trial", lambda *a, **k: [50.0])
     with pytest.raises(ConfigError, match=r"test-set figures.*val\.mean_recall_at_1.*--tune-on-test-sets"):
         sweep.worker(spec, storage, root, [], n_trials=1)
     assert optuna.get_all_study_names(storage) == []  # refused before the study exists
