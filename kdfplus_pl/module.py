@@ -215,9 +215,7 @@ class ContinualLPRModule(L.LightningModule):
             "memory_samples": torch.tensor(float(mem_idx.numel())),
             "embedding_norm": out["embedding"].detach().norm(dim=1).mean(),
         }
-        stats.update(out.get("stats", {}))  # a part's own diagnostics (MICL's σ)
-        if "rehearsal_active" in out:
-            stats["rehearsal/active_fraction"] = torch.tensor(out["rehearsal_active"])
+        stats.update(out.get("stats", {}))  # a part's own diagnostics (MICL's σ, the rehearsal hinge's active share)
         self.log("loss", total.detach(), prog_bar=True, logger=False, batch_size=len(clouds))
         self.log("active", pr.nonzero_fraction, prog_bar=True, logger=False, batch_size=len(clouds))
         if self.protocol_loggers and self.global_step % self.log_every_n_steps == 0 and not self.trainer.fast_dev_run:

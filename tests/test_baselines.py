@@ -16,7 +16,8 @@ from kdfplus_pl.losses import BatchHardTripletLoss
 from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.methods.ewc import EWC, estimate_fisher, ewc_penalty
 from kdfplus_pl.methods.lwf import LwFDistillation, lwf_kd
-from kdfplus_pl.methods.structure import StructureAwareDistillation, chunk_size, relaxation_factor, structure_kd
+from kdfplus_pl.methods.shared import relaxation_factor
+from kdfplus_pl.methods.structure import StructureAwareDistillation, chunk_size, structure_kd
 from kdfplus_pl.protocol import run
 
 

@@ -17,7 +17,7 @@ from kdfplus_pl.memory.buffer import MemoryBuffer
 from kdfplus_pl.methods.ccl import DistributionDistillation, distribution_kd
 from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.methods.micl import MICL, info_nce_mean_pos, uncertainty_weighting
-from kdfplus_pl.methods.structure import relaxation_factor
+from kdfplus_pl.methods.shared import relaxation_factor
 from kdfplus_pl.protocol import build_module, run
 
 TINY_MEM = ["method.memory.num_pairs=16"]

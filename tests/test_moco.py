@@ -12,8 +12,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from kdfplus_pl.errors import ConfigError
-from kdfplus_pl.methods.ccl import DistributionDistillation, Projector
+from kdfplus_pl.methods.ccl import DistributionDistillation
 from kdfplus_pl.methods.moco import ContrastiveBank, KeyEncoder, moco_loss, partner_index
+from kdfplus_pl.methods.shared import Projector
 from kdfplus_pl.protocol import run
 
 TINY_MEM = ["method.memory.num_pairs=16"]

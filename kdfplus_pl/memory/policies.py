@@ -44,6 +44,11 @@ class EqualDomain:
         domains = sorted(set(buffer.domains) | {domain})
         return equal_shares(buffer.num_pairs, len(domains))[domains.index(domain)]
 
+    @staticmethod
+    def largest_share(num_pairs: int, num_domains: int) -> int:
+        """The most pairs one domain brings when the memory holds ``num_domains`` domains."""
+        return max(equal_shares(num_pairs, num_domains))
+
     def make_room(self, buffer: MemoryBuffer, domain: int, rng: np.random.Generator) -> None:
         domains = sorted(set(buffer.domains) | {domain})
         shares = dict(zip(domains, equal_shares(buffer.num_pairs, len(domains))))
@@ -66,7 +71,12 @@ class MaxReplacement:
     name = "max_replacement"
 
     def new_domain_quota(self, buffer: MemoryBuffer, domain: int) -> int:
-        return buffer.num_pairs // len(set(buffer.domains) | {domain})
+        return self.largest_share(buffer.num_pairs, len(set(buffer.domains) | {domain}))
+
+    @staticmethod
+    def largest_share(num_pairs: int, num_domains: int) -> int:
+        """The most pairs one domain brings when the memory holds ``num_domains`` domains."""
+        return num_pairs // num_domains
 
     def insert(self, buffer: MemoryBuffer, domain: int, anchors, positives, rng: np.random.Generator) -> None:
         for a, p in zip(np.asarray(anchors), np.asarray(positives)):

@@ -20,48 +20,13 @@ runs in train mode).
 
 from __future__ import annotations
 
-import copy
-from typing import TypeVar
-
 import torch
 import torch.nn.functional as F
-from torch import nn
 
 from kdfplus_pl.errors import ConfigError
-from kdfplus_pl.methods.base import MethodPart, register_part
+from kdfplus_pl.methods.base import register_part
 from kdfplus_pl.methods.moco import ContrastiveBank
-from kdfplus_pl.methods.structure import RelaxedWeight
-
-
-class Projector(nn.Module):
-    """CCL's / MICL's projection head; returns L2-normalised rows."""
-
-    def __init__(self, in_dim: int = 256, out_dim: int = 128):
-        super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(in_dim, in_dim, bias=False),
-            nn.BatchNorm1d(in_dim),
-            nn.ReLU(inplace=True),
-            nn.Linear(in_dim, out_dim),
-        )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.normalize(self.net(x), dim=1)
-
-
-M = TypeVar("M", bound=nn.Module)
-
-
-def frozen_copy(module: M) -> M:
-    """A frozen eval-mode snapshot (the teacher's projector). Its BatchNorm momentum is 0, so running it in
-    train mode (``teacher_bn=batch``) normalises by the batch without ever moving the saved statistics."""
-    snap = copy.deepcopy(module)
-    for p in snap.parameters():
-        p.requires_grad_(False)
-    for m in snap.modules():
-        if isinstance(m, nn.modules.batchnorm._BatchNorm):
-            m.momentum = 0.0
-    return snap.eval()
+from kdfplus_pl.methods.shared import ProjectorPart, RelaxedWeight
 
 
 def distribution_kd(z: torch.Tensor, z_old: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:
@@ -71,41 +36,6 @@ def distribution_kd(z: torch.Tensor, z_old: torch.Tensor, temperature: float = 0
     with torch.no_grad():
         q = F.softmax(z_old @ z_old.T * mask / temperature, dim=1)
     return F.kl_div(log_p, q, reduction="batchmean")
-
-
-class ProjectorPart(MethodPart):
-    """A part owning a trainable projector and, from domain 1 on, its frozen domain-start snapshot."""
-
-    def __init__(self, proj_dim: int = 128, teacher_bn: str = "running"):
-        if proj_dim < 1:
-            raise ConfigError(f"method.distill.proj_dim={proj_dim} must be >= 1 (CCL / MICL: 128).")
-        if teacher_bn not in ("running", "batch"):
-            raise ConfigError(
-                f"method.distill.teacher_bn={teacher_bn!r}: choose 'batch' (the memory batch's own "
-                "statistics, as the student) or 'running' (the snapshot's, eval mode)."
-            )
-        self.proj_dim = int(proj_dim)
-        self.teacher_bn = teacher_bn
-        self.projector: Projector | None = None
-        self.teacher_projector: Projector | None = None  # not registered: re-snapshotted at every domain start
-
-    def build_modules(self, embedding_dim: int) -> list[nn.Module]:
-        """Called once by the module: what it must register (trained, saved, moved with the model)."""
-        if self.projector is None:
-            self.projector = Projector(int(embedding_dim), self.proj_dim)
-        return [self.projector]
-
-    def on_domain_start(self, module, domain_id: int) -> None:
-        # Like the backbone's teacher: the previous step's projector, frozen, taken before this domain trains.
-        if domain_id > 0 and self.projector is not None:
-            self.teacher_projector = frozen_copy(self.projector)
-
-    def teacher_project(self, emb: torch.Tensor) -> torch.Tensor:
-        # The module's train() does not reach the snapshot: its mode is set here, every call.
-        assert self.teacher_projector is not None, "on_domain_start snapshots it at every domain after the first"
-        tp = self.teacher_projector.to(emb.device).train(self.teacher_bn == "batch" and len(emb) >= 2)
-        with torch.no_grad():
-            return tp(emb)
 
 
 @register_part("distribution")

@@ -8,22 +8,21 @@ Impossible combinations fail here, when the config is composed, not mid-training
 from __future__ import annotations
 
 import difflib
+import importlib
+import pkgutil
 from dataclasses import dataclass, field
 from typing import Any
 
+import kdfplus_pl.methods as _methods
 from kdfplus_pl.errors import ConfigError, build_registered
 from kdfplus_pl.memory.policies import make_policy
-
-# Importing the part modules registers them.
-from kdfplus_pl.methods import ccl as _ccl  # noqa: F401
-from kdfplus_pl.methods import distill as _distill  # noqa: F401
-from kdfplus_pl.methods import ewc as _ewc  # noqa: F401
-from kdfplus_pl.methods import fusion as _fusion  # noqa: F401
-from kdfplus_pl.methods import lwf as _lwf  # noqa: F401
-from kdfplus_pl.methods import micl as _micl  # noqa: F401
-from kdfplus_pl.methods import rehearsal as _rehearsal  # noqa: F401
-from kdfplus_pl.methods import structure as _structure  # noqa: F401
 from kdfplus_pl.methods.base import PARTS, MethodPart
+
+# Every module of the package is imported once, and its @register_part classes register themselves: a new
+# part is a new file, with no list to edit.
+for _info in pkgutil.iter_modules(_methods.__path__):
+    if _info.name != "compose":
+        importlib.import_module(f"{_methods.__name__}.{_info.name}")
 
 # sample_er: CCL's individual memory clouds; pairs_er_mix: MICL's separate memory batch of pairs (the er sampler).
 REPLAY_MODES = ("none", "er", "mix", "sample_er", "pairs_er_mix")

@@ -20,7 +20,7 @@ from torch import nn
 
 from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.methods.base import register_part
-from kdfplus_pl.methods.ccl import ProjectorPart
+from kdfplus_pl.methods.shared import ProjectorPart
 
 # Kendall's σ index → term names; L_tri is the module's ``pr`` plus the part's memory triplet.
 WEIGHTED = (("pr", "tri_memory"), ("mi_cp",), ("mi_seen",), ("mi_new",))

@@ -46,5 +46,5 @@ class Rehearsal(MethodPart):
         old = crit.triplet_losses(teacher, a, p, n)
         new = crit.triplet_losses(out["embedding"][mem], a, p, n)
         hinge = rehearsal_hinge(new, old, self.margin)
-        out["rehearsal_active"] = float((hinge > 0).float().mean())
+        out.setdefault("stats", {})["rehearsal/active_fraction"] = torch.tensor(float((hinge > 0).float().mean()))
         return {"rehearsal": self.weight * hinge.mean()}

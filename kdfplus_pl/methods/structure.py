@@ -16,43 +16,13 @@ docs/baselines.md has the measured memory and time.
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.methods.base import MethodPart, register_part
-
-
-def relaxation_factor(epoch: int, epochs: int, gamma: float = 10.0) -> float:
-    """InCloud's constraint relaxation w_e = 1/(1 + exp(γ(linspace(0,1,E)[e] − 0.5))), e 0-based."""
-    epochs = max(int(epochs), 1)
-    e = min(max(int(epoch), 0), epochs - 1)
-    x = e / (epochs - 1) if epochs > 1 else 0.0  # torch.linspace(0, 1, E)[e]
-    return 1.0 / (1.0 + math.exp(gamma * (x - 0.5)))
-
-
-class RelaxedWeight:
-    """λ with InCloud's constraint relaxation over the epochs (shared by the structure and CCL parts)."""
-
-    part_name: str  # set by register_part on the class it is mixed into
-    weight: float
-    adjust_weight: bool
-    epochs: int | None
-    gamma: float
-
-    def current_weight(self, module) -> float:
-        if not self.adjust_weight:
-            return self.weight
-        epochs = self.epochs or getattr(module.trainer, "max_epochs", None)
-        if epochs is None or epochs < 1:
-            raise ConfigError(
-                f"method.distill ({self.part_name}): the relaxation needs the number of epochs; "
-                "set trainer.max_epochs or method.distill.epochs, or adjust_weight=false."
-            )
-        return self.weight * relaxation_factor(module.current_epoch, epochs, self.gamma)
+from kdfplus_pl.methods.shared import RelaxedWeight
 
 
 def _angles(emb: torch.Tensor, start: int, end: int) -> torch.Tensor:

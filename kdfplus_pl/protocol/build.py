@@ -10,7 +10,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from kdfplus_pl.data.store import DomainStore
 from kdfplus_pl.errors import ConfigError
-from kdfplus_pl.memory.policies import equal_shares
+from kdfplus_pl.memory.policies import make_policy
 from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.protocol.boundary import eval_splits
@@ -108,7 +108,7 @@ def check_memory_fits(cfg: DictConfig, stores: list[DomainStore]) -> None:
             "every domain needs at least one pair. Paper: 256 pairs (512 clouds)."
         )
     for t, store in enumerate(stores[:-1]):  # the last domain's pairs are never replayed
-        share = max(equal_shares(num_pairs, t + 1)) if mem.policy == "equal_domain" else num_pairs // (t + 1)
+        share = make_policy(str(mem.policy)).largest_share(num_pairs, t + 1)
         anchors = int((store.positives.counts() > 0).sum())
         if anchors < share:
             raise ConfigError(
