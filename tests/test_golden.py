@@ -10,7 +10,8 @@ A change that is meant to move the numbers (a new default, a fixed bug) rewrites
 
     KDFPLUS_UPDATE_GOLDEN=1 .venv/bin/pytest tests/test_golden.py -n 2
 
-and the commit says why (rewrite every CPU's file that the change moves, on a machine of that CPU). Each
+and the commit says why (rewrite every CPU's file that the change moves, on a machine of that CPU; a file
+may hold a subset of the backbones, and the others are then skipped on that CPU, saying so). Each
 file records the CPU and the torch build it was written on: float rounding differs between CPU families,
 so each family has its own file, and on a CPU with none (or another torch) the comparison is skipped with
 the reason, never loosened.
@@ -72,11 +73,20 @@ def one_thread():
 def test_recall_matrices_are_the_recorded_ones(method, backbone, compose_cfg, tiny_stores, tmp_path, one_thread):
     key = f"{method}/{backbone}"
     recorded = _recorded()
+    if not UPDATE and recorded["platform"] is None:
+        pytest.skip(
+            f"no golden matrices for this CPU ({_platform()['cpu']}: tests/golden/{GOLDEN.name}): record them with "
+            "KDFPLUS_UPDATE_GOLDEN=1 at a commit whose numbers are known good, to compare"
+        )
     if not UPDATE and recorded["platform"] != _platform():
         pytest.skip(
             f"{GOLDEN.name} was recorded on {recorded['platform']}, this is {_platform()}: "
             f"record this machine's with KDFPLUS_UPDATE_GOLDEN=1 (at a commit whose numbers are known good) to compare"
         )
+    if not UPDATE and not any(k.endswith(f"/{backbone}") for k in recorded["runs"]):
+        # A CPU's file may hold only some backbones (the sparse ones cost several times more to record); a
+        # preset missing on a recorded backbone still fails below.
+        pytest.skip(f"{backbone} is not recorded for this CPU in {GOLDEN.name}: record it with KDFPLUS_UPDATE_GOLDEN=1")
     overrides = [
         f"output.root={tmp_path}",
         f"backbone={backbone}",
