@@ -47,11 +47,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from _timing import StepTimer, median_time  # noqa: E402
 
-from kdfplus_pl.callbacks import MemoryUpdate  # noqa: E402
 from kdfplus_pl.data.datamodule import DomainDataModule  # noqa: E402
-from kdfplus_pl.data.memory_data import MemoryDataset  # noqa: E402
 from kdfplus_pl.data.prepare import prepare_domain  # noqa: E402
 from kdfplus_pl.memory.buffer import MemoryBuffer  # noqa: E402
+from kdfplus_pl.memory.data import MemoryDataset  # noqa: E402
+from kdfplus_pl.memory.update import MemoryUpdate  # noqa: E402
 from kdfplus_pl.methods.compose import build_method  # noqa: E402
 from kdfplus_pl.models.minkloc3d import MinkLoc3D  # noqa: E402
 from kdfplus_pl.models.pointnetvlad import PointNetVLAD  # noqa: E402

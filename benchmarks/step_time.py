@@ -29,9 +29,9 @@ from omegaconf import OmegaConf
 from kdfplus_pl.cli import config_dir
 from kdfplus_pl.config import domain_configs
 from kdfplus_pl.data.datamodule import DomainDataModule
-from kdfplus_pl.data.memory_data import MemoryDataset
 from kdfplus_pl.data.prepare import prepare_domain
 from kdfplus_pl.memory.buffer import MemoryBuffer
+from kdfplus_pl.memory.data import MemoryDataset
 from kdfplus_pl.memory.sampling import select_pairs
 from kdfplus_pl.protocol import build_module
 

@@ -70,45 +70,6 @@ class BatchExpansion(L.Callback):
         self.history = list(state["history"])
 
 
-class MemoryUpdate:
-    """The memory update at a domain boundary (the protocol calls it after fusion and evaluation).
-
-    Select the finished domain's share of pairs with the method's sampling
-    (``random``, or ``loss_aware`` from one inference pass of the loss head over
-    the domain's training clouds), let the policy make room (equal domain or max
-    replacement) and insert them. Only rank 0 selects; the buffer is broadcast so
-    every rank holds the same memory.
-
-    Not a Lightning ``on_fit_end`` hook on purpose: the boundary order is fixed
-    (fuse → evaluate → select) and Lightning would run ``on_fit_end`` before the
-    protocol's evaluation.
-    """
-
-    def __init__(self, method, buffer, seed: int):
-        self.method, self.buffer, self.seed = method, buffer, int(seed)
-        self.last_weights = None
-
-    def on_domain_end(self, trainer, module, datamodule, domain_id: int) -> None:
-        import numpy as np
-
-        from kdfplus_pl.faults import fault_point
-        from kdfplus_pl.memory.sampling import loss_weights, select_pairs
-
-        rng = np.random.default_rng([self.seed, 4242, domain_id])
-        if trainer is None or trainer.is_global_zero:
-            weights = None
-            if self.method.sampling == "loss_aware":
-                pred = module.predict_losses(datamodule.selection_dataloader()).numpy()
-                weights = loss_weights(pred, self.method.sampling_floor)
-                self.last_weights = weights
-            quota = self.method.memory_policy.new_domain_quota(self.buffer, domain_id)
-            anchors, partners = select_pairs(datamodule.store.positives, quota, rng, weights)
-            fault_point("memory_update")
-            self.method.memory_policy.insert(self.buffer, domain_id, anchors, partners, rng)
-        if trainer is not None and trainer.world_size > 1:
-            self.buffer.load_state_dict(trainer.strategy.broadcast(self.buffer.state_dict(), src=0))
-
-
 class FaultPoints(L.Callback):
     """Passes the ``train_step`` fault point after every training batch (see :mod:`kdfplus_pl.faults`)."""
 

@@ -12,8 +12,8 @@ import torch
 import torch.nn.functional as F
 
 from kdfplus_pl.data.datamodule import DomainDataModule
-from kdfplus_pl.data.memory_data import MemoryDataset
 from kdfplus_pl.memory.buffer import MemoryBuffer
+from kdfplus_pl.memory.data import MemoryDataset
 from kdfplus_pl.methods.ccl import DistributionDistillation, distribution_kd
 from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.methods.micl import MICL, info_nce_mean_pos, uncertainty_weighting

@@ -14,10 +14,10 @@ import torch
 from conftest import TINY
 
 from kdfplus_pl.data.datamodule import DomainDataModule
-from kdfplus_pl.data.memory_data import MemoryDataset
 from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.evaluation import SelectionSet, boundary_selection, selection_score
 from kdfplus_pl.memory.buffer import MemoryBuffer
+from kdfplus_pl.memory.data import MemoryDataset
 from kdfplus_pl.memory.sampling import select_pairs
 from kdfplus_pl.methods.fusion import KnowledgeFusion
 from kdfplus_pl.module import batch_statistics

@@ -10,10 +10,10 @@ import torch
 
 from kdfplus_pl.callbacks import BatchExpansion
 from kdfplus_pl.data.datamodule import DomainDataModule
-from kdfplus_pl.data.memory_data import MemoryDataset
 from kdfplus_pl.errors import ConfigError
 from kdfplus_pl.losses import BatchHardTripletLoss
 from kdfplus_pl.memory.buffer import MemoryBuffer
+from kdfplus_pl.memory.data import MemoryDataset
 from kdfplus_pl.methods.compose import build_method
 from kdfplus_pl.methods.distill import ranking_kd
 from kdfplus_pl.methods.fusion import fuse_into
@@ -248,7 +248,7 @@ def test_teacher_unchanged_by_a_domain_of_training(compose_cfg, tiny_stores):
 
 def test_boundary_order_fuse_evaluate_select(compose_cfg, tiny_stores, tmp_path, monkeypatch):
     import kdfplus_pl.protocol.boundary as boundary
-    from kdfplus_pl.callbacks import MemoryUpdate
+    from kdfplus_pl.memory.update import MemoryUpdate
     from kdfplus_pl.methods.fusion import KnowledgeFusion
 
     calls = []

@@ -168,8 +168,8 @@ def test_bank_fill_covers_the_index_space_under_each_replay(compose_cfg, tiny_st
     from types import SimpleNamespace
 
     from kdfplus_pl.data.datamodule import DomainDataModule
-    from kdfplus_pl.data.memory_data import MemoryDataset
     from kdfplus_pl.memory.buffer import MemoryBuffer
+    from kdfplus_pl.memory.data import MemoryDataset
     from kdfplus_pl.protocol import build_module
 
     module = build_module(compose_cfg("method=ccl_contrastive", *TINY_MEM))

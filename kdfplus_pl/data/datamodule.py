@@ -9,16 +9,10 @@ import lightning as L
 from torch.utils.data import DataLoader
 
 from kdfplus_pl.data.datasets import ConcatPairDataset, EvalDataset, PairDataset, identity_collate
-from kdfplus_pl.data.memory_data import (
-    MemoryBatchSampler,
-    MemoryLoader,
-    MemorySampleBatchSampler,
-    MixedPairDataset,
-    concat_csr,
-    memory_positives,
-)
+from kdfplus_pl.data.replay import make_replay
 from kdfplus_pl.data.sampler import PairBatchSampler, StatefulPairLoader
 from kdfplus_pl.data.store import DomainStore, EvalSet
+from kdfplus_pl.memory.data import concat_csr
 
 
 class DomainDataModule(L.LightningDataModule):
@@ -35,7 +29,7 @@ class DomainDataModule(L.LightningDataModule):
         replay: str = "none",
         joint_stores: Sequence[DomainStore] = (),
     ):
-        """``memory``: a :class:`~kdfplus_pl.data.memory_data.MemoryDataset` (or None); ``replay``: er | mix | sample_er | pairs_er_mix | none.
+        """``memory``: a :class:`~kdfplus_pl.memory.data.MemoryDataset` (or None); ``replay``: er | mix | sample_er | pairs_er_mix | none.
 
         ``joint_stores``: joint training (the upper bound): these domains' training clouds join
         ``store``'s in one index space, with domain ids ``domain_id + 1, ...``.
@@ -48,6 +42,7 @@ class DomainDataModule(L.LightningDataModule):
         self.seed = int(seed)
         self.memory = memory if memory is not None and len(memory) else None
         self.replay = replay if self.memory is not None else "none"
+        self.replay_part = make_replay(self.replay)
         self.train_set = PairDataset(store, domain_id)
         positives = store.positives
         if joint_stores:
@@ -55,10 +50,7 @@ class DomainDataModule(L.LightningDataModule):
             self.train_set = ConcatPairDataset(parts)
             for st in joint_stores:
                 positives = concat_csr(positives, st.positives)
-        if self.replay == "mix":
-            # Memory slots join the index space; their positives stay within memory (InCloud).
-            self.train_set = MixedPairDataset(self.train_set, self.memory)
-            positives = concat_csr(store.positives, memory_positives(self.memory, self.memory.stores))
+        self.train_set, positives = self.replay_part.training_set(self.train_set, positives, store, self.memory)
         # The batch size restarts at its start value for every domain (a new sampler per domain).
         self.sampler = PairBatchSampler(positives, batch_start, seed=seed * 1000 + domain_id)
 
@@ -79,21 +71,13 @@ class DomainDataModule(L.LightningDataModule):
             persistent_workers=False,
             position_fn=self._batches_processed,
         )
-        if self.replay not in ("er", "pairs_er_mix", "sample_er"):
+        memory = self.replay_part.memory_loader(
+            self.sampler, self.memory, self.seed * 1000 + self.domain_id, self.num_workers
+        )
+        if memory is None:
             return current
         from lightning.pytorch.utilities import CombinedLoader
 
-        seed = self.seed * 1000 + self.domain_id
-        if self.replay == "sample_er":  # CCL: individual memory clouds
-            mem_sampler = MemorySampleBatchSampler(self.sampler, len(self.memory), seed=seed)
-        else:  # er, and MICL's pairs_er_mix: a memory batch of pairs
-            mem_sampler = MemoryBatchSampler(self.sampler, len(self.memory) // 2, seed=seed)
-        memory = MemoryLoader(
-            self.memory,
-            batch_sampler=mem_sampler,
-            collate_fn=identity_collate,
-            num_workers=self.num_workers,
-        )
         # One current and one memory batch per step; the current domain sets the epoch length.
         return CombinedLoader({"cur": current, "mem": memory}, mode="min_size")
 

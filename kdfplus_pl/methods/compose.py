@@ -14,8 +14,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import kdfplus_pl.methods as _methods
+from kdfplus_pl.data.replay import REPLAYS
 from kdfplus_pl.errors import ConfigError, build_registered
 from kdfplus_pl.memory.policies import make_policy
+from kdfplus_pl.memory.update import SAMPLINGS as SAMPLING_KINDS
 from kdfplus_pl.methods.base import PARTS, MethodPart
 
 # Every module of the package is imported once, and its @register_part classes register themselves: a new
@@ -24,9 +26,9 @@ for _info in pkgutil.iter_modules(_methods.__path__):
     if _info.name != "compose":
         importlib.import_module(f"{_methods.__name__}.{_info.name}")
 
-# sample_er: CCL's individual memory clouds; pairs_er_mix: MICL's separate memory batch of pairs (the er sampler).
-REPLAY_MODES = ("none", "er", "mix", "sample_er", "pairs_er_mix")
-SAMPLINGS = ("random", "loss_aware")
+# The registered replay schemes and memory samplings (data/replay.py, memory/update.py).
+REPLAY_MODES = tuple(REPLAYS)
+SAMPLINGS = tuple(SAMPLING_KINDS)
 # Every key a method block may have: a misspelt one (``rehersal:``) would otherwise train without the part.
 METHOD_KEYS = (
     "name",

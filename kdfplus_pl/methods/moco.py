@@ -119,7 +119,7 @@ class ContrastiveBank:
         dm = module.trainer.datamodule
         assert self.key_encoder is not None, "on_domain_start makes the key encoder"
         enc = self.key_encoder.to(module.device).eval()
-        mixed = dm.replay == "mix"
+        mixed = dm.replay_part.in_index_space
         datasets = [dm.train_set] + ([dm.memory] if dm.memory is not None and not mixed else [])
         keys, domains, positions = [], [], []
         for ds in datasets:

@@ -10,13 +10,14 @@ from pathlib import Path
 import lightning as L
 from omegaconf import DictConfig
 
-from kdfplus_pl.callbacks import BatchExpansion, MemoryUpdate
+from kdfplus_pl.callbacks import BatchExpansion
 from kdfplus_pl.checkpoints import save_checked
 from kdfplus_pl.config import is_joint
 from kdfplus_pl.data.datamodule import DomainDataModule
 from kdfplus_pl.data.store import DomainStore
 from kdfplus_pl.evaluation import boundary_selection, evaluate_splits
 from kdfplus_pl.memory.buffer import MemoryBuffer
+from kdfplus_pl.memory.update import MemoryUpdate
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.protocol.state import RunState
 from kdfplus_pl.protocol.trainer import prune_domain_checkpoints

@@ -11,9 +11,9 @@ from omegaconf import DictConfig
 from kdfplus_pl.callbacks import BatchExpansion
 from kdfplus_pl.config import is_joint
 from kdfplus_pl.data.datamodule import DomainDataModule
-from kdfplus_pl.data.memory_data import MemoryDataset
 from kdfplus_pl.data.store import DomainStore
 from kdfplus_pl.memory.buffer import MemoryBuffer
+from kdfplus_pl.memory.data import MemoryDataset
 from kdfplus_pl.module import ContinualLPRModule
 from kdfplus_pl.protocol.state import RunState
 from kdfplus_pl.protocol.trainer import domain_trainer, sync_buffers

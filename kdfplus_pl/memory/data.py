@@ -55,9 +55,9 @@ class MemoryDataset(Dataset):
         return out
 
     def __getitems__(self, slots: list[int]) -> dict[str, torch.Tensor]:
-        slots = np.asarray(slots, np.int64)
-        batch = gather_by_part(self.views, self.domain[slots], self.local[slots])
-        batch["index"] = torch.from_numpy(slots)  # memory slot ids
+        idx = np.asarray(slots, np.int64)
+        batch = gather_by_part(self.views, self.domain[idx], self.local[idx])
+        batch["index"] = torch.from_numpy(idx)  # memory slot ids
         return batch
 
 

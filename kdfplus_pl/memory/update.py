@@ -1,0 +1,77 @@
+"""The memory update at a domain boundary, and the two ways a finished domain's pairs are drawn for it:
+``random`` (every baseline) and ``loss_aware`` (KDF+: from the loss head's predictions), registered by
+name like the method parts (``method.sampling``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kdfplus_pl.errors import build_registered
+from kdfplus_pl.faults import fault_point
+from kdfplus_pl.memory.sampling import loss_weights, select_pairs
+
+
+class RandomSampling:
+    """Anchors drawn uniformly (no weights)."""
+
+    name = "random"
+
+    def __init__(self, floor: float = 0.01):
+        del floor  # only loss-aware sampling floors its weights
+
+    def weights(self, module, datamodule) -> np.ndarray | None:
+        return None
+
+
+class LossAwareSampling:
+    """Anchors drawn ∝ the loss head's predicted losses, from one inference pass over the domain's training
+    clouds (``memory/sampling.py``: the floor, the successive draw)."""
+
+    name = "loss_aware"
+
+    def __init__(self, floor: float = 0.01):
+        self.floor = float(floor)
+
+    def weights(self, module, datamodule) -> np.ndarray | None:
+        pred = module.predict_losses(datamodule.selection_dataloader()).numpy()
+        return loss_weights(pred, self.floor)
+
+
+SAMPLINGS = {"random": RandomSampling, "loss_aware": LossAwareSampling}
+
+
+def make_sampling(name: str, **options):
+    return build_registered(SAMPLINGS, name, options, "method.sampling")
+
+
+class MemoryUpdate:
+    """The memory update at a domain boundary (the protocol calls it after fusion and evaluation).
+
+    Select the finished domain's share of pairs with the method's sampling
+    (``random``, or ``loss_aware`` from one inference pass of the loss head over
+    the domain's training clouds), let the policy make room (equal domain or max
+    replacement) and insert them. Only rank 0 selects; the buffer is broadcast so
+    every rank holds the same memory.
+
+    Not a Lightning ``on_fit_end`` hook on purpose: the boundary order is fixed
+    (fuse → evaluate → select) and Lightning would run ``on_fit_end`` before the
+    protocol's evaluation.
+    """
+
+    def __init__(self, method, buffer, seed: int):
+        self.method, self.buffer, self.seed = method, buffer, int(seed)
+        self.sampling = make_sampling(method.sampling or "random", floor=method.sampling_floor)
+        self.last_weights = None
+
+    def on_domain_end(self, trainer, module, datamodule, domain_id: int) -> None:
+        rng = np.random.default_rng([self.seed, 4242, domain_id])
+        if trainer is None or trainer.is_global_zero:
+            weights = self.sampling.weights(module, datamodule)
+            if weights is not None:
+                self.last_weights = weights
+            quota = self.method.memory_policy.new_domain_quota(self.buffer, domain_id)
+            anchors, partners = select_pairs(datamodule.store.positives, quota, rng, weights)
+            fault_point("memory_update")
+            self.method.memory_policy.insert(self.buffer, domain_id, anchors, partners, rng)
+        if trainer is not None and trainer.world_size > 1:
+            self.buffer.load_state_dict(trainer.strategy.broadcast(self.buffer.state_dict(), src=0))
