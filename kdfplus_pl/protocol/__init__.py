@@ -5,11 +5,10 @@ The loop is here (:func:`run`); its named steps live beside it: ``training`` (on
 run carries and resumes from), ``trainer`` (the Lightning Trainer and loggers), ``build`` (the model and
 the checks before training), ``run_folder`` (naming) and ``results`` (results.json, figures).
 
-For each domain t: build its DataModule; ``fit`` (a fresh Trainer, optimizer
-and growing batch); at the boundary, the parts' ``on_domain_end`` (fusion,
-memory updates of later methods), then evaluate every domain seen so far
-(row t of R); write the protocol checkpoint and the progress file. At the end:
-mR@1 and Forgetting by the paper's formulas, ``results.json``, plots.
+For each domain t: build its DataModule; ``fit`` (a fresh Trainer, optimizer and growing batch); at the
+boundary, the choices on held-out data, the parts' ``on_domain_end`` (fusion), the evaluation of every
+domain seen so far (row t of R) and the memory update; then the protocol checkpoint and the progress
+file. At the end: mR@1 and Forgetting by the paper's formulas, ``results.json``, plots.
 
 Two levels of state make a run resumable: Lightning's ``last.ckpt`` within a
 domain, and the protocol checkpoint between domains. On start the loop skips
