@@ -284,13 +284,18 @@ def plot_first_domain_curves(
     curves: dict[str, tuple[list[float], list[float | None]]], path: str | os.PathLike, domain: str = "the first domain"
 ) -> Path:
     """The paper's Fig. 1: per method, R@1 on the first domain after each step (solid) and Forgetting (dashed)."""
+    import matplotlib
+
     fig = _new_figure((7.0, 4.5))
     ax = fig.add_subplot(1, 1, 1)
-    for _k, (method, (recall, forget)) in enumerate(sorted(curves.items())):
+    # One colour a method: the default cycle repeats after ten, and Table II has more methods than that.
+    colours = matplotlib.colormaps["tab20"].colors
+    for k, (method, (recall, forget)) in enumerate(sorted(curves.items())):
         steps = np.arange(1, len(recall) + 1)
-        line = ax.plot(steps, recall, "-o", label=f"{method} R@1")[0]
+        colour = colours[(2 * k) % 20 if k < 10 else (2 * k + 1) % 20]
+        ax.plot(steps, recall, "-o", color=colour, label=f"{method} R@1")
         f = [np.nan if v is None else v for v in forget]
-        ax.plot(steps, f, "--s", color=line.get_color(), label=f"{method} F")
+        ax.plot(steps, f, "--s", color=colour, label=f"{method} F")
     ax.set_xticks(range(1, 1 + max(len(r) for r, _ in curves.values())))
     ax.set_xlabel("after training step")
     ax.set_ylabel("%")
