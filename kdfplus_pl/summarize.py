@@ -24,9 +24,7 @@ are what docs/results/ accumulates.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import glob
-import io
 import json
 import re
 import shlex
@@ -34,6 +32,8 @@ import statistics
 import sys
 from pathlib import Path
 from typing import Any
+
+from kdfplus_pl.utils import atomic_write_text
 
 KEEP = (
     "domains",
@@ -424,8 +424,7 @@ def render(path: str, check: bool) -> int:
             ap.error(
                 f"{path}: a block may only print tables (no --render, --collect, --csv, --figures): {m.group('args')}"
             )
-        with contextlib.redirect_stdout(io.StringIO()):
-            body, warnings = report(args, ap)
+        body, warnings = report(args, ap)
         body += "".join(f"\n\n> kdfplus-report: warning: {w}" for w in warnings)
         new = f"{m.group(1)}{body}\n{m.group(4)}"
         if new != m.group(0):
@@ -438,7 +437,7 @@ def render(path: str, check: bool) -> int:
             print(f"kdfplus-report: {path}: out of date: kdfplus-report {a}", file=sys.stderr)
         return 1 if stale else 0
     if stale:
-        Path(path).write_text(new_text)
+        atomic_write_text(Path(path), new_text)  # a kill mid-write never leaves a half document
     print(f"kdfplus-report: {path}: {len(stale)} block(s) regenerated")
     return 0
 
