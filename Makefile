@@ -42,7 +42,7 @@ demo: setup  ## run the main job: KDF+ on the 4-step synthetic protocol (about 8
 	WANDB_MODE=$${WANDB_MODE:-disabled} $(BIN)/kdfplus-train experiment=demo method=$(METHOD)
 
 test: setup lint docs  ## run the quality gate, the docs build and the whole test suite (what CI runs)
-	WANDB_MODE=disabled $(BIN)/pytest -n auto --maxprocesses=4 --durations=15
+	WANDB_MODE=disabled $(BIN)/pytest -n auto --maxprocesses=4 --dist worksteal --durations=15
 
 lint: setup  ## ruff (lint and formatting) and mypy (types of the methods, memory and metrics), configured in pyproject.toml
 	$(BIN)/ruff check .
@@ -53,7 +53,7 @@ docs: setup  ## build the docs site into site/ (mkdocs, strict: a broken link or
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 
 check: setup lint  ## the edit-test loop: lint, then the fast tier (every test not marked slow)
-	WANDB_MODE=disabled $(BIN)/pytest -n auto --maxprocesses=4 -m "not slow" --durations=10
+	WANDB_MODE=disabled $(BIN)/pytest -n auto --maxprocesses=4 --dist worksteal -m "not slow" --durations=10
 
 bench: setup  ## print training throughput, neighbour-search and backbone ratios
 	$(BIN)/python benchmarks/throughput.py

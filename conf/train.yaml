@@ -55,6 +55,7 @@ data:
 output:
   root: outputs                             # run folders go under it
   run_dir: null                             # explicit run folder; default: deterministic name under output.root
+  figures: true                             # draw recall_matrix.png, recall_matrix_val.png and curves.png at the end
 
 hydra:
   run:

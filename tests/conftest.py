@@ -42,6 +42,7 @@ TINY = [
     "trainer=tiny",
     "trainer.accelerator=cpu",
     "logger=csv",
+    "output.figures=false",  # the tests that read the figures turn them on
 ]
 
 

@@ -25,7 +25,13 @@ def _record(run_dir: Path, keys: tuple[bytes, ...], timeout: float = 60.0) -> by
 def test_offline_wandb_run_holds_the_recall_table_and_summary(compose_cfg, tiny_stores, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
-    cfg = compose_cfg(f"output.root={tmp_path}", "logger=wandb", "protocol.stop_after=2", "eval.untrained=false")
+    cfg = compose_cfg(
+        f"output.root={tmp_path}",
+        "logger=wandb",
+        "protocol.stop_after=2",
+        "eval.untrained=false",
+        "output.figures=true",
+    )
     summary = run(cfg)
     run_dir = Path(summary["run_dir"])
     runs = list((run_dir / "wandb").glob("offline-run-*"))

@@ -97,19 +97,22 @@ def finish(
         },
     )
     tested = state.test.evaluated()
+    figures = bool(cfg.output.get("figures", True))  # off: results.json and the tables only (about 1 s less a run)
     heatmap = None
-    if tested:
+    if tested and figures:
         heatmap = plot_recall_heatmap(
             names[:k], R, run_dir / "recall_matrix.png", title=f"{method} / {cfg.backbone.name}: Recall@1, test sets"
         )
         plot_curves(names[:k], R, run_dir / "curves.png")
     if val is not None:
-        val_heatmap = plot_recall_heatmap(
-            names[:k],
-            R_val,
-            run_dir / "recall_matrix_val.png",
-            title=f"{method} / {cfg.backbone.name}: Recall@1, validation split",
-        )
+        val_heatmap = None
+        if figures:
+            val_heatmap = plot_recall_heatmap(
+                names[:k],
+                R_val,
+                run_dir / "recall_matrix_val.png",
+                title=f"{method} / {cfg.backbone.name}: Recall@1, validation split",
+            )
         log_recall_matrix(loggers, names[:k], R_val, heatmap_png=val_heatmap, prefix="val/")
         heatmap = heatmap or val_heatmap
     log_recall_matrix(loggers, names[:k], R, heatmap_png=heatmap if tested else None, summary=results)

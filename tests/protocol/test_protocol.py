@@ -2,6 +2,7 @@
 
 import csv
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,7 +14,7 @@ from kdfplus_pl.protocol import run
 @pytest.fixture(scope="module")
 def full_run(compose_cfg, tiny_stores, tmp_path_factory):
     out = tmp_path_factory.mktemp("full")
-    cfg = compose_cfg(f"output.root={out}")
+    cfg = compose_cfg(f"output.root={out}", "output.figures=true")
     return run(cfg), cfg
 
 
@@ -191,6 +192,7 @@ def test_fast_dev_run_smoke(compose_cfg, tiny_stores, tmp_path):
     assert summary["completed_steps"] == 4
     assert summary["mean_recall_at_1"] >= 0
     assert summary["protocol"] == "synthetic_4step"  # the preset's name, recorded beside its domains
+    assert not list(Path(summary["run_dir"]).glob("*.png"))  # output.figures=false draws none
 
 
 def test_resumed_run_keeps_the_logs_of_finished_domains(compose_cfg, tiny_stores, tmp_path):
