@@ -8,6 +8,7 @@
 # over the same file skips the lines being run and counts them against its slots (SLOTS=2 by default;
 # QUEUE_POLL_S, 15 by default, is how often a full queue looks for a free slot).
 set -euo pipefail
+command -v flock >/dev/null || { echo "tools/queue.sh needs flock, which util-linux provides (Debian: apt install util-linux)" >&2; exit 2; }
 commit=$1 queue=$2 out=$3
 slots=${SLOTS:-2} poll=${QUEUE_POLL_S:-15}
 here=$(cd "$(dirname "$0")/.." && pwd)
@@ -34,6 +35,7 @@ run() {
   name=$(log_name "$1")
   exec {lock}>"$out/logs/$name.lock"
   flock -n "$lock" || return 0  # another queue took it meanwhile
+  done_line "$1" && return 0  # or finished it while this one waited for a slot
   (cd "$tree" && "$here/.venv/bin/kdfplus-train" $1 output.root="$out" data.root="$here/data_cache" logger=csv > "$out/logs/$name.log" 2>&1) \
     && echo "$1" >> "$queue.done"
 }

@@ -97,7 +97,7 @@ def finish(
         },
     )
     tested = state.test.evaluated()
-    figures = bool(cfg.output.get("figures", True))  # off: results.json and the tables only (about 1 s less a run)
+    figures = bool(cfg.output.figures)  # off: results.json and the tables only (about 1 s less a run)
     heatmap = None
     if tested and figures:
         heatmap = plot_recall_heatmap(

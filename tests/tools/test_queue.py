@@ -44,10 +44,10 @@ def repo(tmp_path):
     return root
 
 
-def _queue(repo: Path, lines: list[str], out: Path, slots: int = 2, wait: bool = True):
+def _queue(repo: Path, lines: list[str], out: Path, slots: int = 2, wait: bool = True, poll: float = 0.2):
     qfile = repo / "queue.txt"
     qfile.write_text("# a comment line\n\n" + "\n".join(lines) + "\n")
-    env = {**os.environ, "EVENTS": str(repo / "events.txt"), "SLOTS": str(slots), "QUEUE_POLL_S": "0.2"}
+    env = {**os.environ, "EVENTS": str(repo / "events.txt"), "SLOTS": str(slots), "QUEUE_POLL_S": str(poll)}
     cmd = ["bash", str(repo / "tools" / "queue.sh"), "abc1234", str(qfile), str(out)]
     if wait:
         return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
@@ -109,3 +109,33 @@ def test_a_second_queue_skips_the_line_running_and_counts_it_against_its_slots(r
     assert _most_at_once(ev) == 2
     done = (repo / "queue.txt.done").read_text().split("\n")[:-1]
     assert sorted(done) == ["method=a sleep=1", "method=b sleep=1", "method=long sleep=3"]
+
+
+@pytest.mark.skipif(shutil.which("flock") is None, reason="queue.sh needs flock (util-linux)")
+def test_a_line_another_queue_finished_while_this_one_waited_is_not_run_again(repo, tmp_path):
+    out = tmp_path / "out"
+    lines = ["method=long sleep=2", "method=short sleep=0.3"]
+    # The first queue polls often: when its long run ends it runs the short line at once. The second polls
+    # slowly, waiting on the same slot, and finds the short line done when it looks again.
+    first = _queue(repo, lines, out, slots=1, wait=False, poll=0.2)
+    deadline = time.time() + 30
+    while not (repo / "events.txt").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    res = _queue(repo, lines, out, slots=1, poll=4)
+    assert first.wait(timeout=60) == 0 and res.returncode == 0, res.stderr
+    starts = [n for k, n, _ in _events(repo) if k == "start"]
+    assert starts.count("short") == 1 and starts.count("long") == 1
+    assert sorted((repo / "queue.txt.done").read_text().split("\n")[:-1]) == sorted(lines)
+
+
+def test_without_flock_the_queue_says_what_to_install(repo, tmp_path):
+    empty = tmp_path / "bin"
+    empty.mkdir()
+    res = subprocess.run(
+        ["/bin/bash", str(repo / "tools" / "queue.sh"), "abc1234", str(repo / "queue.txt"), str(tmp_path / "out")],
+        env={"PATH": str(empty)},
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert res.returncode == 2 and "needs flock" in res.stderr and "util-linux" in res.stderr
